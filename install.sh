@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# One-step set-up on Debian/Ubuntu: the system library Open3D needs, then slam-app itself
+# with its test extras. Safe to run again.
+set -euo pipefail
+cd "$(dirname "$0")"
+SUDO=""
+if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  export DEBIAN_FRONTEND=noninteractive
+  $SUDO apt-get update -qq
+  $SUDO apt-get install -y -qq libusb-1.0-0
+fi
+# torch is pinned in pyproject.toml to the CPU build 2.13.0; a looser pin pulls a multi-GB CUDA build.
+python3 -m pip install --quiet --disable-pip-version-check -e ".[test]"

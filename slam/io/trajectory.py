@@ -1,0 +1,177 @@
+"""Trajectory file formats: TUM, KITTI and Open3D ``.log``.
+
+All poses are camera-to-world (T_world_cam), 4x4 float64. Every reader accepts a path or an
+open text stream and raises TrajectoryFormatError naming the line; every writer writes full
+precision (``repr`` of float64) so that a round trip is exact.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import IO, Iterator, Union
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slam.errors import TrajectoryFormatError
+from slam.io.atomic import atomic_write_text
+from slam.types import Trajectory
+
+Source = Union[str, Path, IO[str]]
+
+
+def _lines(source: Source) -> Iterator[tuple[int, str, str]]:
+    """(line number, stripped line, source name) for non-empty, non-comment lines."""
+    if isinstance(source, (str, Path)):
+        name = str(source)
+        try:
+            text = Path(source).read_text()
+        except FileNotFoundError:
+            raise TrajectoryFormatError(f"{name}: file not found") from None
+        except UnicodeDecodeError:
+            raise TrajectoryFormatError(f"{name}: not a text file") from None
+        stream: IO[str] = io.StringIO(text)
+    else:
+        name = getattr(source, "name", "<stream>")
+        stream = source
+    for number, line in enumerate(stream, start=1):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            yield number, line, name
+
+
+def _floats(line: str, count: int, number: int, name: str, what: str) -> list[float]:
+    parts = line.replace(",", " ").split()
+    if len(parts) != count:
+        raise TrajectoryFormatError(
+            f"{name}:{number}: expected {count} numbers ({what}), found {len(parts)}: {line[:80]!r}"
+        )
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise TrajectoryFormatError(f"{name}:{number}: not a number in {line[:80]!r}") from None
+    if not np.all(np.isfinite(values)):
+        raise TrajectoryFormatError(f"{name}:{number}: NaN or infinite value in {line[:80]!r}")
+    return values
+
+
+def pose_from_tum(values: list[float] | np.ndarray) -> np.ndarray:
+    """4x4 pose from ``tx ty tz qx qy qz qw`` (Hamilton quaternion, any norm > 0)."""
+    t, q = np.asarray(values[:3], float), np.asarray(values[3:7], float)
+    norm = np.linalg.norm(q)
+    if norm < 1e-9:
+        raise ValueError("zero quaternion")
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+    pose[:3, 3] = t
+    return pose
+
+
+def pose_to_tum(pose: np.ndarray) -> np.ndarray:
+    """``tx ty tz qx qy qz qw`` (qw >= 0) of a 4x4 pose."""
+    q = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    if q[3] < 0:
+        q = -q
+    return np.concatenate([pose[:3, 3], q])
+
+
+def read_tum(source: Source) -> Trajectory:
+    """Read ``timestamp tx ty tz qx qy qz qw`` lines ('#' comments allowed)."""
+    stamps, poses = [], []
+    for number, line, name in _lines(source):
+        values = _floats(line, 8, number, name, "timestamp tx ty tz qx qy qz qw")
+        try:
+            poses.append(pose_from_tum(values[1:]))
+        except ValueError:
+            raise TrajectoryFormatError(f"{name}:{number}: zero-length quaternion") from None
+        stamps.append(values[0])
+    return Trajectory(np.array(stamps), np.array(poses).reshape(-1, 4, 4))
+
+
+def format_tum(trajectory: Trajectory, header: str | None = "timestamp tx ty tz qx qy qz qw") -> str:
+    """The TUM text of a trajectory, full precision (evo reads it)."""
+    out = [f"# {header}\n"] if header else []
+    for stamp, pose in zip(trajectory.timestamps, trajectory.poses):
+        out.append(" ".join(repr(float(v)) for v in [stamp, *pose_to_tum(pose)]) + "\n")
+    return "".join(out)
+
+
+def write_tum(trajectory: Trajectory, target: Union[str, Path, IO[str]]) -> None:
+    """Write a TUM file (atomically for a path)."""
+    _write(format_tum(trajectory), target)
+
+
+def read_kitti(source: Source, times: Source | None = None) -> Trajectory:
+    """Read KITTI poses (12 numbers a line: the top 3x4 of T_world_cam, row-major).
+
+    ``times`` is the optional KITTI ``times.txt`` (one timestamp a line); without it the
+    timestamps are the line indices.
+    """
+    poses = []
+    for number, line, name in _lines(source):
+        pose = np.eye(4)
+        pose[:3, :] = np.array(_floats(line, 12, number, name, "3x4 row-major pose")).reshape(3, 4)
+        poses.append(pose)
+    if times is None:
+        stamps = np.arange(len(poses), dtype=np.float64)
+    else:
+        stamps = np.array([_floats(l, 1, n, nm, "timestamp")[0] for n, l, nm in _lines(times)])
+        if len(stamps) != len(poses):
+            raise TrajectoryFormatError(
+                f"KITTI times file has {len(stamps)} timestamps but the poses file {len(poses)} poses"
+            )
+    return Trajectory(stamps, np.array(poses).reshape(-1, 4, 4))
+
+
+def write_kitti(
+    trajectory: Trajectory, target: Union[str, Path, IO[str]], times: Union[str, Path, IO[str], None] = None
+) -> None:
+    """Write KITTI poses and, if ``times`` is given, the matching times file."""
+    text = "".join(
+        " ".join(repr(float(v)) for v in pose[:3, :].reshape(-1)) + "\n" for pose in trajectory.poses
+    )
+    _write(text, target)
+    if times is not None:
+        _write("".join(f"{float(t)!r}\n" for t in trajectory.timestamps), times)
+
+
+def read_log(source: Source, rate_hz: float = 30.0) -> Trajectory:
+    """Read an Open3D / Redwood ``.log``: per frame a line ``id id n`` and 4 rows of T_world_cam.
+
+    Timestamps are ``frame id / rate_hz`` (the format has none).
+    """
+    lines = list(_lines(source))
+    if len(lines) % 5:
+        name = lines[-1][2] if lines else "<log>"
+        raise TrajectoryFormatError(
+            f"{name}: {len(lines)} lines is not a multiple of 5 (a header line + 4 matrix rows per frame)"
+        )
+    stamps, poses = [], []
+    for k in range(0, len(lines), 5):
+        number, header, name = lines[k]
+        parts = header.split()
+        if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts):
+            raise TrajectoryFormatError(f"{name}:{number}: expected a header 'id id n', got {header!r}")
+        rows = [_floats(l, 4, n, nm, "matrix row") for n, l, nm in lines[k + 1 : k + 5]]
+        stamps.append(int(parts[0]) / rate_hz)
+        poses.append(np.array(rows))
+    return Trajectory(np.array(stamps), np.array(poses).reshape(-1, 4, 4))
+
+
+def write_log(trajectory: Trajectory, target: Union[str, Path, IO[str]], rate_hz: float = 30.0) -> None:
+    """Write an Open3D ``.log``; the frame id is ``round(timestamp * rate_hz)``."""
+    n = len(trajectory)
+    out = []
+    for stamp, pose in zip(trajectory.timestamps, trajectory.poses):
+        frame_id = int(round(stamp * rate_hz))
+        out.append(f"{frame_id} {frame_id} {n}\n")
+        out.extend(" ".join(repr(float(v)) for v in row) + "\n" for row in pose)
+    _write("".join(out), target)
+
+
+def _write(text: str, target: Union[str, Path, IO[str]]) -> None:
+    if isinstance(target, (str, Path)):
+        atomic_write_text(target, text)
+    else:
+        target.write(text)

@@ -1,0 +1,58 @@
+import json
+
+import yaml
+from click.testing import CliRunner
+
+from slam import __version__
+from slam.cli import cli
+from slam.config import SlamConfig
+
+
+def run(*args):
+    return CliRunner().invoke(cli, list(args), obj={})
+
+
+def test_version_and_help():
+    assert __version__ in run("--version").output
+    result = run("--help")
+    assert result.exit_code == 0
+    for command in ("config", "info", "synth", "demo"):
+        assert command in result.output
+
+
+def test_config_prints_loadable_defaults(tmp_path):
+    result = run("config")
+    assert result.exit_code == 0
+    assert SlamConfig.model_validate(yaml.safe_load(result.output)) == SlamConfig()
+    out = tmp_path / "my.yaml"
+    assert run("config", "--set", "dataset.stride=2", "-o", str(out)).exit_code == 0
+    assert yaml.safe_load(out.read_text())["dataset"]["stride"] == 2
+
+
+def test_known_errors_are_one_line_and_exit_1(tmp_path):
+    result = run("config", "--set", "dataset.bogus=1")
+    assert result.exit_code == 1
+    assert result.output.startswith("error: invalid config")
+    assert len(result.output.strip().splitlines()) == 1
+    result = run("info", str(tmp_path / "nowhere"))
+    assert result.exit_code == 1
+    assert "no such folder" in result.output
+
+
+def test_info_on_tum_fr1_rpy(data_dir):
+    result = run("info", str(data_dir / "tum_fr1_rpy"), "--json")
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.output[result.output.index("{"):])
+    assert info["layout"] == "tum"
+    assert info["frames"] == 331
+    assert (info["width"], info["height"]) == (640, 480)
+    assert info["intrinsics"]["fx"] == 517.3 and info["intrinsics"]["cy"] == 255.3
+    assert "fr1" in info["intrinsics_source"]
+    assert info["frames_with_ground_truth"] >= 329
+
+
+def test_info_options_select_frames(data_dir):
+    result = run("info", str(data_dir / "tum_fr1_rpy"), "--json", "--stride", "2", "--last", "99")
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.output[result.output.index("{"):])
+    assert info["frames"] == 50
