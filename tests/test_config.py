@@ -24,7 +24,7 @@ def test_override_sets_nested_value_with_yaml_typing():
         (["dataset.strid=2"], "unknown key 'dataset.strid'"),
         (["dataset.stride=0"], "dataset.stride"),
         (["dataset.stride"], "key=value"),
-        (["seed.x=1"], "not a section"),
+        (["seed=1", "seed.x=2"], "not a section"),
     ],
 )
 def test_bad_overrides_raise_config_error(overrides, fragment):

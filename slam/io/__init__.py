@@ -12,7 +12,7 @@ from typing import Callable
 
 from slam.config import DatasetConfig
 from slam.errors import DatasetError
-from slam.io import tum
+from slam.io import generic, icl_nuim, redwood, seven_scenes, tum
 from slam.io.base import RGBDDataset
 
 
@@ -26,8 +26,17 @@ class Layout:
     tree: str
 
 
+# Guessing order matters: a TUM folder also holds rgb/ + depth/ (generic would match), and a
+# Redwood folder is a generic folder pair plus camera_intrinsic.json or a .log trajectory.
 LAYOUTS: dict[str, Layout] = {
     "tum": Layout("tum", tum.looks_like, tum.open_tum, tum.LAYOUT_TREE),
+    "icl_nuim": Layout("icl_nuim", icl_nuim.looks_like, icl_nuim.open_icl_nuim, icl_nuim.LAYOUT_TREE),
+    "seven_scenes": Layout(
+        "seven_scenes", seven_scenes.looks_like, seven_scenes.open_seven_scenes,
+        seven_scenes.LAYOUT_TREE,
+    ),
+    "redwood": Layout("redwood", redwood.looks_like, redwood.open_redwood, redwood.LAYOUT_TREE),
+    "generic": Layout("generic", generic.looks_like, generic.open_generic, generic.LAYOUT_TREE),
 }
 
 

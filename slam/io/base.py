@@ -308,15 +308,20 @@ class RGBDDataset:
                     f"{self.intrinsics.height}; give matching intrinsics in intrinsics.json"
                 )
             kept.append(record)
-        skipped = len(records) - len(kept) + skipped_by_reader
-        total = len(records) + skipped_by_reader
         if not kept:
             raise DatasetError(f"{self.root}: none of the {len(records)} frames is readable")
-        if skipped > self.config.max_skipped_fraction * total:
+        # The reader's skips are counted over everything listed, the unreadable images over the
+        # selection: combining them as fractions keeps the verdict independent of stride/first/last
+        # (counting both in frames would let --stride 10 turn 5 % missing depth into 33 %).
+        listed = self.total_records + skipped_by_reader
+        unreadable = len(records) - len(kept)
+        unusable = 1.0 - (1.0 - skipped_by_reader / listed) * (1.0 - unreadable / len(records))
+        if unusable > self.config.max_skipped_fraction + 1e-9:
             raise DatasetError(
-                f"{self.root}: {skipped} of {total} frames are unusable "
-                f"({_format_counts(self.report.skipped)}), more than the allowed fraction "
-                f"{self.config.max_skipped_fraction}; repair the files or raise "
+                f"{self.root}: {unusable:.0%} of the frames are unusable ({skipped_by_reader} of "
+                f"{listed} listed dropped while pairing, {unreadable} of {len(records)} selected "
+                f"unreadable: {_format_counts(self.report.skipped)}), more than the allowed "
+                f"fraction {self.config.max_skipped_fraction}; repair the files or raise "
                 f"dataset.max_skipped_fraction"
             )
         return kept
@@ -345,11 +350,21 @@ class RGBDDataset:
             self.report.warn("the sampled depth frames have no valid depth at all")
             return
         median = float(np.median(medians))
+        fix = (
+            "set the right scale with --set dataset.depth_scale=N "
+            "(TUM/ICL: 5000, 7-Scenes/Redwood: 1000)"
+        )
         if median > 20.0 or median < 0.05:
             raise DatasetError(
                 f"{self.root}: median depth is {median:.3g} m with depth scale {self.depth_scale:g} "
-                f"units per metre, implausible for an RGB-D camera; set the right scale with "
-                f"--set dataset.depth_scale=N (TUM/ICL: 5000, 7-Scenes/Redwood: 1000)"
+                f"units per metre, implausible for an RGB-D camera; {fix}"
+            )
+        if median > 6.0 or median < 0.4:
+            # Millimetres read at TUM's 5000/m (or the reverse) are off by 5x and can still look
+            # plausible: say so, but do not refuse a genuinely close or far scene.
+            self.report.warn(
+                f"median depth is {median:.3g} m with depth scale {self.depth_scale:g} units per "
+                f"metre, unusual for an RGB-D camera; if the depth is in other units, {fix}"
             )
 
     def _associate_ground_truth(self) -> np.ndarray:

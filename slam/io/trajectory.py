@@ -139,21 +139,32 @@ def write_kitti(
 def read_log(source: Source, rate_hz: float = 30.0) -> Trajectory:
     """Read an Open3D / Redwood ``.log``: per frame a line ``id id n`` and 4 rows of T_world_cam.
 
-    Timestamps are ``frame id / rate_hz`` (the format has none).
+    Timestamps are ``frame id / rate_hz`` (the format has none). A frame cut short, a header
+    that is not three integers or a matrix whose last row is not ``0 0 0 1`` raises
+    TrajectoryFormatError naming the line.
     """
     lines = list(_lines(source))
-    if len(lines) % 5:
-        name = lines[-1][2] if lines else "<log>"
-        raise TrajectoryFormatError(
-            f"{name}: {len(lines)} lines is not a multiple of 5 (a header line + 4 matrix rows per frame)"
-        )
     stamps, poses = [], []
     for k in range(0, len(lines), 5):
         number, header, name = lines[k]
         parts = header.split()
         if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts):
-            raise TrajectoryFormatError(f"{name}:{number}: expected a header 'id id n', got {header!r}")
-        rows = [_floats(l, 4, n, nm, "matrix row") for n, l, nm in lines[k + 1 : k + 5]]
+            raise TrajectoryFormatError(
+                f"{name}:{number}: expected a frame header 'id id n' (3 integers), got {header[:80]!r}"
+            )
+        block = lines[k + 1 : k + 5]
+        if len(block) < 4:
+            raise TrajectoryFormatError(
+                f"{name}:{number}: the frame with header {header!r} has {len(block)} of 4 matrix "
+                f"rows before the file ends ({len(lines)} lines, not a multiple of 5: a header "
+                f"line + 4 matrix rows per frame)"
+            )
+        rows = [_floats(l, 4, n, nm, "matrix row") for n, l, nm in block]
+        if not np.allclose(rows[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            last_number, last_line, _ = block[3]
+            raise TrajectoryFormatError(
+                f"{name}:{last_number}: the last matrix row must be '0 0 0 1', got {last_line[:80]!r}"
+            )
         stamps.append(int(parts[0]) / rate_hz)
         poses.append(np.array(rows))
     return Trajectory(np.array(stamps), np.array(poses).reshape(-1, 4, 4))
