@@ -1,0 +1,32 @@
+"""Procedural indoor RGB-D scenes with exact ground truth, rendered on the CPU.
+
+- :data:`SCENES` / :func:`build_scene`: named scenes (``room``, ``office``, ``apartment``),
+  deterministic for a seed; world frame in metres with z up.
+- :meth:`Scene.trajectory`: the ground-truth walk, ``T_world_cam`` at 30 Hz.
+- :class:`Renderer`: colour, clean depth and Kinect-like noisy depth for any pose.
+- :func:`render_dataset`: a whole sequence written in a dataset layout (TUM by default).
+"""
+
+from slam.synth.noise import KinectNoise
+from slam.synth.render import (
+    Renderer,
+    RenderedView,
+    SynthResult,
+    camera_intrinsics,
+    frame_rng,
+    render_dataset,
+)
+from slam.synth.scenes import SCENES, Scene, build_scene
+
+__all__ = [
+    "SCENES",
+    "KinectNoise",
+    "RenderedView",
+    "Renderer",
+    "Scene",
+    "SynthResult",
+    "build_scene",
+    "camera_intrinsics",
+    "frame_rng",
+    "render_dataset",
+]

@@ -1,0 +1,262 @@
+"""The synthetic scenes: determinism, geometric truth of depth, consistency of poses and depth,
+honest revisits (same and opposite direction, with real view overlap), texture richness."""
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from slam.errors import SlamError
+from slam.eval.overlap import view_angle_deg, view_overlap
+from slam.synth import SCENES, KinectNoise, Renderer, Scene, build_scene, camera_intrinsics, frame_rng, render_dataset
+from slam.synth.geometry import Room, SceneBuilder
+from slam.synth.trajectories import Leg, look_rotation
+
+SMALL = camera_intrinsics(160, 120)
+QVGA = camera_intrinsics(320, 240)
+
+
+@pytest.fixture(scope="module")
+def scenes() -> dict[str, Scene]:
+    return {name: build_scene(name, 0) for name in SCENES}
+
+
+def _box_scene(size=(4.0, 3.0, 2.5)) -> Scene:
+    b = SceneBuilder("box", 0)
+    b.room(Room("box", 0.0, 0.0, *size), {s: "plaster" for s in "nsew"}, floor="tiles")
+    return Scene("box", 0, b, [Leg(((1.0, 1.0), (2.0, 1.0)))], "an empty box room")
+
+
+def _pose(position, forward) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = look_rotation(np.asarray(forward, float)[None])[0]
+    T[:3, 3] = position
+    return T
+
+
+def test_camera_defaults_and_scaling():
+    k = camera_intrinsics()
+    assert (k.width, k.height, k.fx, k.fy, k.cx, k.cy) == (640, 480, 525.0, 525.0, 319.5, 239.5)
+    assert camera_intrinsics(320, 240) == k.scaled(0.5)
+
+
+def test_unknown_scene_lists_the_valid_names():
+    with pytest.raises(SlamError) as info:
+        build_scene("castle", 0)
+    assert all(name in str(info.value) for name in ("room", "office", "apartment"))
+
+
+def test_render_is_deterministic_for_a_seed(scenes):
+    again, other = build_scene("room", 0), build_scene("room", 1)
+    pose = scenes["room"].trajectory().poses[40]
+    a = Renderer(scenes["room"], SMALL).render(pose, frame_rng(0, 40))
+    b = Renderer(again, SMALL).render(pose, frame_rng(0, 40))
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth_noisy, b.depth_noisy)
+    assert np.array_equal(scenes["room"].trajectory().poses, again.trajectory().poses)
+    c = Renderer(other, SMALL).render(pose, frame_rng(1, 40))
+    assert np.abs(a.rgb.astype(int) - c.rgb).mean() > 10  # other textures and layout
+    assert not np.allclose(other.trajectory().poses[:50], scenes["room"].trajectory().poses[:50])
+
+
+def test_clean_depth_equals_the_box_geometry():
+    scene = _box_scene()
+    renderer = Renderer(scene, QVGA, noise=None)
+    k = QVGA
+    for position, forward in (((1.0, 1.5, 1.2), (1, 0, 0)), ((1.3, 1.1, 1.4), (np.cos(0.5), np.sin(0.5), -0.3))):
+        T = _pose(position, forward)
+        depth = renderer.render(T).depth_clean
+        # expected z-depth: the nearest positive hit on the six box planes, ray by ray
+        u, v = np.meshgrid(np.arange(k.width), np.arange(k.height))
+        d_cam = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, float)], -1)
+        d = d_cam @ T[:3, :3].T
+        o = np.asarray(position)
+        t_best = np.full(u.shape, np.inf)
+        for axis, lo, hi in ((0, 0.0, 4.0), (1, 0.0, 3.0), (2, 0.0, 2.5)):
+            for plane in (lo, hi):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = (plane - o[axis]) / d[..., axis]
+                t_best = np.where((t > 0) & (t < t_best), t, t_best)
+        assert np.abs(depth - t_best).max() < 1e-3
+    # facing the east wall squarely from 3 m: every wall pixel has depth 3 (z-depth, not range)
+    depth = renderer.render(_pose((1.0, 1.5, 1.25), (1, 0, 0))).depth_clean
+    centre = depth[k.height // 2 - 40 : k.height // 2 + 40, k.width // 2 - 80 : k.width // 2 + 80]
+    assert np.abs(centre - 3.0).max() < 1e-3
+
+
+def test_rendered_depth_agrees_with_direct_ray_casting(scenes):
+    scene = scenes["apartment"]
+    pose = scene.trajectory().poses[300]
+    depth = Renderer(scene, QVGA, noise=None).render(pose).depth_clean
+    rng = np.random.default_rng(0)
+    us, vs = rng.integers(0, QVGA.width, 200), rng.integers(0, QVGA.height, 200)
+    rays_cam = np.stack([(us - QVGA.cx) / QVGA.fx, (vs - QVGA.cy) / QVGA.fy, np.ones(200)], 1)
+    unit = rays_cam / np.linalg.norm(rays_cam, axis=1, keepdims=True)
+    rays = np.concatenate([np.tile(pose[:3, 3], (200, 1)), unit @ pose[:3, :3].T], 1).astype(np.float32)
+    t_range = scene.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    assert np.abs(depth[vs, us] - t_range * unit[:, 2]).max() < 1e-3  # depth = range * cos
+
+
+def _reprojection_stats(view_i, view_j, T_i, T_j, k):
+    """Colour difference and depth agreement of frame i's pixels reprojected into frame j."""
+    v, u = np.mgrid[0 : k.height : 2, 0 : k.width : 2]
+    z = view_i.depth_clean[v, u]
+    ok = z > 0
+    u, v, z = u[ok], v[ok], z[ok]
+    p = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], 1)
+    T = np.linalg.inv(T_j) @ T_i
+    q = p @ T[:3, :3].T + T[:3, 3]
+    uj = np.rint(k.fx * q[:, 0] / q[:, 2] + k.cx).astype(int)
+    vj = np.rint(k.fy * q[:, 1] / q[:, 2] + k.cy).astype(int)
+    inside = (q[:, 2] > 0) & (uj >= 0) & (uj < k.width) & (vj >= 0) & (vj < k.height)
+    zj = view_j.depth_clean[vj[inside], uj[inside]]
+    consistent = np.abs(zj - q[inside, 2]) < 0.02 * q[inside, 2]
+    a = view_i.rgb[v[inside], u[inside]][consistent].astype(int)
+    b = view_j.rgb[vj[inside], uj[inside]][consistent].astype(int)
+    return float(np.median(np.abs(a - b))), float(consistent.mean())
+
+
+def test_depth_and_poses_agree_by_reprojection(scenes):
+    scene = scenes["room"]
+    poses = scene.trajectory().poses
+    renderer = Renderer(scene, QVGA, noise=None)
+    i, j = 100, 112
+    vi, vj = renderer.render(poses[i]), renderer.render(poses[j])
+    diff, consistent = _reprojection_stats(vi, vj, poses[i], poses[j], QVGA)
+    assert consistent > 0.8 and diff < 8, (consistent, diff)
+    # the same check against a pose 5 cm and 2 degrees off must be clearly worse
+    a = np.radians(2.0)
+    nudge = np.eye(4)
+    nudge[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    nudge[:3, 3] = [0.05, 0.0, 0.0]
+    wrong = poses[j] @ nudge
+    bad_diff, bad_consistent = _reprojection_stats(vi, vj, poses[i], wrong, QVGA)
+    assert bad_consistent < consistent - 0.2 or bad_diff > 2 * diff + 4, (bad_consistent, bad_diff)
+
+
+def _revisit_pairs(scene: Scene, step: int = 10):
+    traj = scene.trajectory()
+    renderer = Renderer(scene, SMALL, noise=None)
+    idx = np.arange(0, len(traj), step)
+    poses, stamps = traj.poses[idx], traj.timestamps[idx]
+    depths = [renderer.render_depth(p) for p in poses]
+    pairs = []
+    for a in range(len(idx)):
+        for b in range(a + 1, len(idx)):
+            dist = float(np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]))
+            if stamps[b] - stamps[a] <= 5.0 or dist > 4.0:
+                continue
+            overlap = min(view_overlap(depths[a], poses[a], poses[b], SMALL, depths[b], stride=2),
+                          view_overlap(depths[b], poses[b], poses[a], SMALL, depths[a], stride=2))
+            pairs.append((dist, view_angle_deg(poses[a], poses[b]), overlap))
+    return np.array(pairs)
+
+
+# minimum counts of pairs > 5 s apart, centres within 2.5 m, overlap >= 0.2 both ways (sampled at 3 Hz)
+_REVISITS = {"room": (100, 4), "office": (15, 40), "apartment": (50, 40)}
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_walks_revisit_places_from_the_same_and_the_opposite_direction(scenes, name):
+    pairs = _revisit_pairs(scenes[name])
+    near, real = pairs[:, 0] <= 2.5, pairs[:, 2] >= 0.2
+    same = int(np.sum(near & real & (pairs[:, 1] < 30)))
+    opposite = int(np.sum(near & real & (pairs[:, 1] > 90)))
+    min_same, min_opposite = _REVISITS[name]
+    assert same >= min_same, f"{name}: only {same} same-direction revisits"
+    assert opposite >= min_opposite, f"{name}: only {opposite} opposite-direction revisits"
+    if name == "office":  # out and back along the corridor: cameras facing each other
+        facing = int(np.sum(real & (pairs[:, 1] > 150)))
+        assert facing >= 5, f"only {facing} revisits at > 150 degrees"
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_walks_are_smooth_collision_free_and_return_to_the_start(scenes, name):
+    scene = scenes[name]
+    traj = scene.trajectory()
+    assert np.allclose(np.diff(traj.timestamps), 1 / 30.0)
+    speed = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1) * 30.0
+    assert 0.3 <= np.median(speed) <= 0.8 and speed.max() < 1.0
+    rel = np.einsum("nji,njk->nik", traj.poses[:-1, :3, :3], traj.poses[1:, :3, :3])
+    turn = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))) * 30.0
+    assert turn.max() < 75.0
+    assert 1.25 <= traj.positions[:, 2].min() and traj.positions[:, 2].max() <= 1.65
+    assert scene.distance_to_surfaces(traj.positions).min() > 0.3
+    assert np.linalg.norm(traj.positions[-1] - traj.positions[0]) < 0.15
+    assert view_angle_deg(traj.poses[0], traj.poses[-1]) < 10.0
+    R = traj.poses[:, :3, :3]
+    assert np.allclose(np.einsum("nij,nik->njk", R, R), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(R), 1.0)
+
+
+def test_trajectory_length_can_be_cut(scenes):
+    scene = scenes["room"]
+    head = scene.trajectory(20, start_time=5.0)
+    assert len(head) == 20 and head.timestamps[0] == 5.0
+    assert np.array_equal(head.poses, scene.trajectory().poses[:20])
+    with pytest.raises(ValueError, match="n_frames"):
+        scene.trajectory(scene.n_frames + 1)
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_textures_are_rich_enough_for_sift(scenes, name):
+    scene = scenes[name]
+    traj = scene.trajectory()
+    renderer = Renderer(scene, QVGA)
+    sift = cv2.SIFT_create()
+    counts = []
+    for i in np.linspace(0, len(traj) - 1, 6).astype(int):
+        grey = cv2.cvtColor(renderer.render(traj.poses[i], frame_rng(0, i)).rgb, cv2.COLOR_RGB2GRAY)
+        counts.append(len(sift.detect(grey, None)))
+    assert min(counts) >= 100, counts
+    if name == "room":
+        full = Renderer(scene, camera_intrinsics()).render(traj.poses[0], frame_rng(0, 0)).rgb
+        assert len(sift.detect(cv2.cvtColor(full, cv2.COLOR_RGB2GRAY), None)) >= 300
+
+
+def test_places_look_different_except_the_deliberate_twins(scenes):
+    keys = [s.key for s in scenes["apartment"].surfaces]
+    assert len(set(k for k in keys if not k.startswith("twin-"))) == sum(not k.startswith("twin-") for k in keys)
+    twins = [k for k in keys if k.startswith("twin-cabinet/front")]
+    assert len(twins) == 2  # the same cabinet in two rooms
+    posters = [d for s in scenes["apartment"].surfaces for d in s.decals if d.key == "twin-poster"]
+    assert len(posters) == 2
+
+
+def test_depth_noise_is_kinect_like():
+    scene = _box_scene((8.0, 6.0, 2.6))
+    renderer = Renderer(scene, QVGA, noise=KinectNoise())
+    T = _pose((5.0, 3.0, 1.3), (1, 0, 0))  # 3 m from the east wall
+    view = renderer.render(T, frame_rng(0, 0))
+    wall = view.depth_clean > 2.99
+    err = (view.depth_noisy - view.depth_clean)[wall & (view.depth_noisy > 0)]
+    sigma = KinectNoise().sigma(3.0)
+    assert 0.5 * sigma < err.std() < 3.0 * sigma
+    holes = float(np.mean(view.depth_noisy == 0))
+    assert 0.001 < holes < 0.3
+    values = np.unique(view.depth_noisy[wall & (view.depth_noisy > 0)])
+    assert len(values) < 20  # disparity quantisation: a handful of depth levels near 3 m
+    far = renderer.render(_pose((0.5, 3.0, 1.3), (1, 0, 0)), frame_rng(0, 1))
+    assert np.all(far.depth_noisy[far.depth_clean > 6.2] == 0)  # beyond the sensor's range
+
+
+def test_render_dataset_writes_a_consistent_tum_folder(tmp_path):
+    result = render_dataset(tmp_path / "room", scene="room", seed=0, width=160, height=120, n_frames=6,
+                            layout="tum", progress=False)
+    out = result.out_dir
+    assert result.n_frames == 6 and result.intrinsics == SMALL and result.frames_per_second > 0
+    assert len(list((out / "rgb").glob("*.png"))) == 6 and len(list((out / "depth").glob("*.png"))) == 6
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["scene"] == "room" and meta["n_frames"] == 6
+    gt = [line.split() for line in (out / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    depth_rows = [line.split() for line in (out / "depth.txt").read_text().splitlines() if not line.startswith("#")]
+    scene = build_scene("room", 0)
+    pose = scene.trajectory(6).poses[3]
+    assert np.allclose([float(v) for v in gt[3][1:4]], pose[:3, 3], atol=1e-9)
+    raw = cv2.imread(str(out / depth_rows[3][1]), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16
+    clean = Renderer(scene, SMALL, noise=None).render_depth(pose)
+    ok = raw > 0
+    assert ok.mean() > 0.8
+    assert np.median(np.abs(raw[ok] / 5000.0 - clean[ok])) < 0.02  # same metric frame as the GT
