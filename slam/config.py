@@ -8,7 +8,7 @@ defaults as YAML; every run folder gets the resolved config.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -33,6 +33,9 @@ class DatasetConfig(_Closed):
     depth_scale: Optional[float] = Field(
         None, gt=0, description="raw depth units per metre; none = the layout's default"
     )
+    undistort: bool = Field(
+        True, description="undistort frames on load when the camera has distortion coefficients"
+    )
     association_max_dt: float = Field(
         0.02, gt=0, description="max seconds between associated colour, depth and ground truth"
     )
@@ -41,11 +44,40 @@ class DatasetConfig(_Closed):
     )
 
 
+class TrackingConfig(_Closed):
+    """How frames are tracked and keyframes chosen."""
+
+    scale: float = Field(0.5, gt=0, le=1, description="image scale used for tracking (0.5: 640x480 -> 320x240)")
+    method: Literal["point_to_plane", "hybrid"] = Field("point_to_plane", description="dense refinement loss")
+    voxel_size: float = Field(0.01, gt=0, description="voxel of the local tracking model (m)")
+    block_count: int = Field(10000, gt=0, description="voxel blocks preallocated for the tracking model")
+    depth_min: float = Field(0.1, ge=0, description="nearest depth used (m)")
+    depth_max: float = Field(4.0, gt=0, description="farthest depth used (m)")
+    trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation in voxels")
+    odometry_distance: float = Field(0.07, gt=0, description="max point distance for dense correspondences (m)")
+    features: int = Field(800, ge=0, description="SIFT features per frame for the motion guess; 0 disables it")
+    ratio_test: float = Field(0.8, gt=0, le=1)
+    pnp_reprojection_px: float = Field(2.0, gt=0)
+    pnp_min_inliers: int = Field(10, ge=6)
+    min_fitness: float = Field(0.3, ge=0, le=1, description="dense fitness below this is a failed step")
+    max_speed: float = Field(2.0, gt=0, description="plausible camera speed, m/s")
+    max_angular_speed: float = Field(360.0, gt=0, description="plausible rotation rate, deg/s")
+    max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
+    max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
+    min_valid_depth: float = Field(0.05, ge=0, le=1, description="frames with less valid depth (fraction of pixels) are not fused")
+    max_lost_frames: int = Field(5, ge=0, description="consecutive failed frames before a new segment starts")
+    keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
+    keyframe_rotation: float = Field(10.0, gt=0, description="... or this much rotation (deg)")
+    keyframe_max_gap: int = Field(30, ge=1, description="... or after this many frames")
+    keyframe_scale: float = Field(0.5, gt=0, le=1, description="image scale stored with each keyframe")
+
+
 class SlamConfig(_Closed):
     """The root config of a run."""
 
     seed: int = Field(0, description="seeds numpy, torch and open3d for repeatable runs")
     dataset: DatasetConfig = DatasetConfig()
+    tracking: TrackingConfig = TrackingConfig()
 
 
 def load_config(path: Path | None = None, overrides: list[str] | None = None) -> SlamConfig:

@@ -58,7 +58,13 @@ def test_fr1_rpy_frames_intrinsics_and_ground_truth(rpy):
     np.testing.assert_allclose(poses[:, 3, :], np.tile([0, 0, 0, 1.0], (len(poses), 1)))
 
 
-def test_fr1_rpy_depth_in_metres_and_rgb_order(rpy):
+@pytest.fixture(scope="module")
+def rpy_raw(data_dir: Path):
+    return open_dataset(data_dir / "tum_fr1_rpy", DatasetConfig(undistort=False))
+
+
+def test_fr1_rpy_depth_in_metres_and_rgb_order(rpy_raw):
+    rpy = rpy_raw
     frame = rpy[100]
     assert frame.index == 100 and frame.timestamp == rpy.timestamps[100]
     assert frame.depth.dtype == np.float32 and frame.depth.shape == (480, 640)
@@ -70,6 +76,26 @@ def test_fr1_rpy_depth_in_metres_and_rgb_order(rpy):
     bgr = cv2.imread(str(rpy.records[100].color_path), cv2.IMREAD_COLOR)
     np.testing.assert_array_equal(frame.rgb, bgr[:, :, ::-1])
     assert not np.array_equal(frame.rgb[:, :, 0], frame.rgb[:, :, 2])  # so the order matters
+
+
+def test_fr1_frames_are_undistorted_by_default(rpy, rpy_raw):
+    assert rpy.distortion is not None and rpy.distortion[0] == pytest.approx(0.2624)
+    raw, undistorted = rpy_raw[100], rpy[100]
+    k = rpy.intrinsics.matrix
+    expected = cv2.undistort(raw.rgb, k, np.array(rpy.distortion), None, k)
+    # Same K before and after: only the lens model changes. Borders differ by interpolation.
+    inner = (slice(40, -40), slice(40, -40))
+    diff = np.abs(undistorted.rgb[inner].astype(int) - expected[inner].astype(int))
+    assert np.mean(diff) < 2.0
+    assert np.mean(np.abs(undistorted.rgb[inner].astype(int) - raw.rgb[inner].astype(int))) > 5.0
+    # Depth is resampled by nearest neighbour: every undistorted value is a raw value.
+    values = set(np.unique(raw.depth).tolist())
+    assert set(np.unique(undistorted.depth).tolist()) <= values
+
+
+def test_fr3_has_no_distortion(data_dir):
+    ds = open_dataset(data_dir / "tum_fr3_cabinet_keyframes")
+    assert ds.distortion is None
 
 
 def test_fr1_xyz_two_frames(data_dir):

@@ -191,6 +191,7 @@ class RGBDDataset:
         ground_truth_source: Optional[Path] = None,
         report: Optional[DatasetReport] = None,
         depth_invalid_value: Optional[int] = None,
+        distortion: Optional[tuple[float, ...]] = None,
     ) -> None:
         self.name = name
         self.layout = layout
@@ -203,6 +204,15 @@ class RGBDDataset:
         self.report = report or DatasetReport()
         self.config = config
         self._depth_invalid_value = depth_invalid_value
+        # OpenCV radial-tangential coefficients (k1 k2 p1 p2 k3) of the colour camera. Frames are
+        # undistorted on load (same K), so every later stage sees an ideal pinhole camera.
+        self.distortion = tuple(distortion) if distortion and any(distortion) else None
+        self._undistort_maps = None
+        if self.distortion is not None and config.undistort:
+            k = intrinsics.matrix
+            self._undistort_maps = cv2.initUndistortRectifyMap(
+                k, np.array(self.distortion), None, k, (intrinsics.width, intrinsics.height), cv2.CV_32FC1
+            )
         self.total_records = len(records)
         self._records = self._validate(self._select(records))
         self.timestamps = np.array([r.timestamp for r in self._records], dtype=np.float64)
@@ -219,12 +229,14 @@ class RGBDDataset:
             raise IndexError(f"frame {index} out of range for {len(self)} frames")
         index %= len(self)
         record = self._records[index]
-        return Frame(
-            index=index,
-            timestamp=record.timestamp,
-            rgb=self._load_color(record.color_path),
-            depth=self._load_depth(record.depth_path),
-        )
+        rgb = self._load_color(record.color_path)
+        depth = self._load_depth(record.depth_path)
+        if self._undistort_maps is not None:
+            map1, map2 = self._undistort_maps
+            rgb = cv2.remap(rgb, map1, map2, cv2.INTER_LINEAR)
+            # Nearest neighbour: interpolating depth across an edge invents surfaces.
+            depth = cv2.remap(depth, map1, map2, cv2.INTER_NEAREST)
+        return Frame(index=index, timestamp=record.timestamp, rgb=rgb, depth=depth)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

@@ -42,6 +42,12 @@ TUM_INTRINSICS = {
     "fr2": Intrinsics(640, 480, 520.9, 521.0, 325.1, 249.7),
     "fr3": Intrinsics(640, 480, 535.4, 539.2, 320.1, 247.6),
 }
+# TUM's distortion coefficients (k1 k2 p1 p2 k3); fr3 images are already undistorted.
+TUM_DISTORTION = {
+    "fr1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "fr2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+    "fr3": (0.0, 0.0, 0.0, 0.0, 0.0),
+}
 ROS_DEFAULT_INTRINSICS = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
 
 
@@ -49,21 +55,37 @@ def looks_like(root: Path) -> bool:
     return (root / "rgb.txt").is_file() and (root / "depth.txt").is_file()
 
 
-def tum_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str]:
-    """Intrinsics from ``intrinsics.json``, else from the folder name, else the ROS default."""
+def tum_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str, tuple[float, ...] | None]:
+    """Intrinsics, their source and distortion: from ``intrinsics.json`` (optional key
+    ``distortion``: k1 k2 p1 p2 k3), else the TUM calibration named by the folder, else the ROS
+    default."""
     custom = root / "intrinsics.json"
     if custom.is_file():
-        return read_intrinsics_json(custom)[0], str(custom)
+        intrinsics, extra = read_intrinsics_json(custom)
+        return intrinsics, str(custom), _distortion(extra.get("distortion"), custom)
     name = root.resolve().name.lower()
     for key, intrinsics in TUM_INTRINSICS.items():
         long_key = "freiburg" + key[2]
         if key in name or long_key in name:
-            return intrinsics, f"TUM {key} calibration (from the folder name {root.resolve().name!r})"
+            source = f"TUM {key} calibration (from the folder name {root.resolve().name!r})"
+            return intrinsics, source, TUM_DISTORTION[key]
     report.warn(
         f"no intrinsics.json and the folder name {root.resolve().name!r} names no TUM sensor "
         f"(fr1/fr2/fr3): using the ROS default 525/525/319.5/239.5; write intrinsics.json to fix"
     )
-    return ROS_DEFAULT_INTRINSICS, "ROS default (fallback)"
+    return ROS_DEFAULT_INTRINSICS, "ROS default (fallback)", None
+
+
+def _distortion(value: object, path: Path) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        coefficients = tuple(float(v) for v in value)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        coefficients = ()
+    if len(coefficients) not in (4, 5, 8):
+        raise DatasetError(f"{path}: 'distortion' must list 4, 5 or 8 numbers (k1 k2 p1 p2 [k3 ...])")
+    return coefficients
 
 
 def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
@@ -105,7 +127,7 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
             ground_truth = read_tum(gt_path)
         except TrajectoryFormatError as exc:
             raise DatasetError(f"ground truth: {exc}") from None
-    intrinsics, source = tum_intrinsics(root, report)
+    intrinsics, source, distortion = tum_intrinsics(root, report)
     return RGBDDataset(
         name=root.resolve().name,
         layout="tum",
@@ -118,4 +140,5 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
         ground_truth=ground_truth,
         ground_truth_source=gt_path if ground_truth is not None else None,
         report=report,
+        distortion=distortion,
     )
