@@ -117,6 +117,71 @@ def info_cmd(dataset_dir: Path, config_file: Path | None, overrides: tuple[str, 
     click.echo(json.dumps(info.to_dict(), indent=2) if as_json else info.to_text())
 
 
+@cli.command("process")
+@click.argument("dataset_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="run folder (default: runs/<dataset>-<time>)")
+@_dataset_options
+@click.option("--loops", "loop_mode", default=None, help="loop-closure mode (none)")
+@click.option("--max-frames", type=int, default=None, help="process at most this many frames")
+@click.option("--no-progress", is_flag=True, help="no progress bars")
+@_handle_errors
+def process_cmd(dataset_dir: Path, out_dir: Path | None, config_file: Path | None, overrides: tuple[str, ...],
+                loop_mode: str | None, max_frames: int | None, no_progress: bool, **dataset: Any) -> None:
+    """Run the SLAM on DATASET_DIR: trajectory, keyframes, pose graph, mesh, metrics."""
+    from slam.io import open_dataset
+    from slam.pipeline import check_out_dir, default_out_dir, run
+
+    if loop_mode not in (None, "none"):
+        raise SlamError(f"loop mode {loop_mode!r} is not available yet; use --loops none")
+    config = _resolve_config(config_file, overrides, **dataset)
+    if max_frames is not None:
+        if max_frames < 1:
+            raise SlamError("--max-frames must be at least 1")
+        last = config.dataset.first + max_frames * config.dataset.stride - 1
+        if config.dataset.last is None or config.dataset.last > last:
+            config = config.model_copy(update={"dataset": config.dataset.model_copy(update={"last": last})})
+    ds = open_dataset(dataset_dir, config.dataset)
+    out_dir = out_dir or default_out_dir(ds.root)
+    check_out_dir(out_dir, ds.root)
+    result = run(ds, config, out_dir, progress=not no_progress)
+    click.echo(_summary(result))
+
+
+def _summary(result: Any) -> str:
+    m = result.metrics
+    fps = m["frames_per_second"]
+    lines = [f"run folder   {result.out_dir}"]
+    for key in ("trajectory", "keyframes", "mesh", "pose_graph", "metrics"):
+        if key in result.files:
+            lines.append(f"  {key:<11}{result.files[key].name}")
+    lines.append(f"frames       {m['dataset']['frames']} ({m['tracking']['keyframes']} keyframes, "
+                 f"{m['tracking']['segments']} segment(s), {m['tracking']['lost_frames']} lost)")
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in m["time_s"].items())
+    lines.append(f"time         {times}")
+    lines.append(f"speed        {fps['tracking']:.1f} frames/s tracking, {fps['end_to_end']:.1f} frames/s end to end")
+    lines.append(f"peak memory  {m['peak_rss_mb']:.0f} MB")
+    if "ate" in m:
+        lines.append(f"ATE          rmse {m['ate']['rmse']:.4f} m, max {m['ate']['max']:.4f} m "
+                     f"(tracking only: rmse {m['ate_tracking_only']['rmse']:.4f} m)")
+    return "\n".join(lines)
+
+
+@cli.command("evaluate")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--gt", "gt_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="ground truth in TUM format (default: the dataset's groundtruth.txt)")
+@_handle_errors
+def evaluate_cmd(run_dir: Path, gt_path: Path | None) -> None:
+    """ATE / RPE of a run against ground truth, with plots, added to its metrics.json."""
+    from slam.eval.evaluate import evaluate_run, format_evaluation
+
+    result = evaluate_run(run_dir, gt_path)
+    click.echo(f"ground truth {result.ground_truth}")
+    click.echo(format_evaluation(result.metrics))
+    click.echo("plots        " + ", ".join(str(p) for p in result.plots))
+
+
 @cli.command("synth")
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--scene", default="room", show_default=True, help="scene name (see --list)")
@@ -141,17 +206,28 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
 @cli.command("demo")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/demo"), show_default=True)
 @click.option("--scene", default="room", show_default=True)
-@click.option("--frames", "n_frames", type=int, default=None, help="limit the number of frames")
+@click.option("--frames", "n_frames", type=int, default=300, show_default=True, help="frames to render (0: the whole walk)")
+@click.option("--no-progress", is_flag=True, help="no progress bars")
 @_handle_errors
-def demo_cmd(out_dir: Path, scene: str, n_frames: int | None) -> None:
-    """Render the built-in synthetic scene and run the main job on it."""
-    from slam.io.info import dataset_info
+def demo_cmd(out_dir: Path, scene: str, n_frames: int | None, no_progress: bool) -> None:
+    """Render the built-in synthetic scene, run the SLAM on it and evaluate it."""
+    from slam.eval.evaluate import evaluate_run, format_evaluation
+    from slam.io import open_dataset
+    from slam.pipeline import run
     from slam.synth import render_dataset
 
     data_dir = out_dir / f"synth_{scene}"
-    result = render_dataset(data_dir, scene=scene, seed=0, n_frames=n_frames, progress=True)
-    click.echo(f"rendered {result.n_frames} frames ({result.frames_per_second:.1f} frames/s) -> {data_dir}")
-    click.echo(dataset_info(data_dir, DatasetConfig()).to_text())
+    rendered = render_dataset(data_dir, scene=scene, seed=0, n_frames=n_frames or None,
+                              progress=not no_progress, overwrite=True)
+    click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
+    config = SlamConfig()
+    result = run(open_dataset(data_dir, config.dataset), config, out_dir / "run", progress=not no_progress)
+    click.echo(_summary(result))
+    evaluation = evaluate_run(result.out_dir)
+    click.echo(format_evaluation(evaluation.metrics))
+    click.echo(f"mesh:       {result.files['mesh']}")
+    click.echo(f"trajectory: {result.files['trajectory']}")
+    click.echo("plots:      " + ", ".join(str(p) for p in evaluation.plots))
 
 
 def main() -> None:

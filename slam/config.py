@@ -72,12 +72,81 @@ class TrackingConfig(_Closed):
     keyframe_scale: float = Field(0.5, gt=0, le=1, description="image scale stored with each keyframe")
 
 
+class PoseGraphConfig(_Closed):
+    """How the keyframe pose graph is optimised (Open3D global optimisation, LM + line process)."""
+
+    max_correspondence_distance: float = Field(
+        0.07, gt=0,
+        description="Open3D's max_correspondence_distance (m): sets the line-process scale mu "
+                    "that decides when a loop edge is an outlier (the depth_diff_max of Open3D's "
+                    "reconstruction system, which uses 0.07)",
+    )
+    edge_prune_threshold: float = Field(
+        0.25, gt=0, lt=1, description="loop edges whose line-process weight ends below this are pruned"
+    )
+    preference_loop_closure: float = Field(
+        1.0, gt=0,
+        description="scales the line-process threshold: a loop is pruned when it disagrees with "
+                    "the rest of the graph by more than ~sqrt(preference) * "
+                    "max_correspondence_distance of point displacement (7 cm at 1.0). Open3D "
+                    "suggests 0.1 for frame-level graphs within a 100-frame fragment, where edges "
+                    "agree to millimetres; on a whole-sequence keyframe graph 0.1 (2.2 cm) pruned "
+                    "90 % of the correct loops in the fr2_desk test (1 deg / 2 cm odometry noise), "
+                    "1.0 keeps ~90 % and still prunes every gross (>= 0.3 m) wrong loop",
+    )
+    reference_node: int = Field(0, ge=0, description="keyframe whose pose is held fixed")
+    segment_link_information: float = Field(
+        1e-3, gt=0,
+        description="information scale of a segment_link edge (a link across a tracking break, "
+                    "its relative pose only a prediction): keeps the graph connected while "
+                    "letting loops place the segments",
+    )
+    max_iterations: int = Field(100, ge=1, description="LM iterations per optimisation pass")
+    graduated_steps: int = Field(
+        3, ge=0,
+        description="extra optimisation passes before the final one, with the correspondence "
+                    "distance widened by graduated_factor**k, so loops that close a large drift "
+                    "are not pruned on their initial residual; 0 = plain Open3D",
+    )
+    graduated_factor: float = Field(4.0, gt=1, description="widening of the kernel per graduated step")
+
+
+class MappingConfig(_Closed):
+    """How frames are fused into the TSDF map and the mesh extracted."""
+
+    voxel_size: float = Field(0.01, gt=0, description="TSDF voxel edge (m)")
+    block_resolution: int = Field(16, ge=4, le=32, description="voxels per block edge")
+    block_count: int = Field(
+        2000, ge=16,
+        description="voxel blocks allocated at the start; the hash map grows when needed "
+                    "(each block is block_resolution**3 * 20 bytes, 80 KiB at 16)",
+    )
+    depth_min: float = Field(0.1, ge=0, description="nearer depth is ignored (m)")
+    depth_max: float = Field(3.0, gt=0, description="farther depth is ignored (m)")
+    trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation, in voxels")
+    weight_threshold: float = Field(
+        1.0, gt=0,
+        description="a voxel is meshed when its weight (fused frames that saw it) is above this: "
+                    "1.0 needs 2 views (drops single-frame outliers), 0.5 meshes single views, "
+                    "Open3D's 3.0 needs 4",
+    )
+    integrate_every: int = Field(1, ge=1, description="fuse() integrates every n-th frame")
+    scale: float = Field(1.0, gt=0, le=1, description="image scale used for fusion (0.5: 640x480 -> 320x240)")
+
+
 class SlamConfig(_Closed):
     """The root config of a run."""
 
-    seed: int = Field(0, description="seeds numpy, torch and open3d for repeatable runs")
+    seed: int = Field(0, description="seeds numpy, OpenCV, torch and open3d for repeatable runs")
+    deterministic: bool = Field(
+        True,
+        description="run Open3D on one thread: its parallel reductions otherwise make two runs "
+        "differ by millimetres (measured: 3.5 mm over 60 frames of tum_fr1_rpy)",
+    )
     dataset: DatasetConfig = DatasetConfig()
     tracking: TrackingConfig = TrackingConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+    mapping: MappingConfig = MappingConfig()
 
 
 def load_config(path: Path | None = None, overrides: list[str] | None = None) -> SlamConfig:

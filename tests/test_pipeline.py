@@ -1,0 +1,142 @@
+"""The whole run on rendered and real data, and on broken input: it finishes, says what
+happened, and writes valid outputs — or refuses with a clear error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+
+from slam.config import SlamConfig, load_config
+from slam.errors import SlamError
+from slam.io import open_dataset
+from slam.io.trajectory import read_tum
+from slam.pipeline import check_out_dir, default_out_dir, run
+from slam.synth import render_dataset
+
+# Synthetic frames are rendered at 320x240 and tracked at full resolution to keep tests fast.
+FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size=0.02"]
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "room"
+    render_dataset(out, scene="room", seed=0, width=320, height=240, n_frames=45, progress=False)
+    return out
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rewrite_list(folder: Path, name: str, keep) -> None:
+    lines = (folder / name).read_text().splitlines()
+    header = [l for l in lines if l.startswith("#")]
+    rows = [l for l in lines if l and not l.startswith("#")]
+    (folder / name).write_text("\n".join(header + [r for k, r in enumerate(rows) if keep(k, r)]) + "\n")
+
+
+def _run(dataset_dir: Path, out: Path, *overrides: str):
+    config = load_config(None, [*FAST, *overrides])
+    return run(open_dataset(dataset_dir, config.dataset), config, out, progress=False)
+
+
+def _check_outputs(result, n_frames: int) -> dict:
+    out = result.out_dir
+    for name in ("config.yaml", "trajectory.tum", "keyframes.tum", "mesh.ply", "pose_graph.json",
+                 "pose_graph.g2o", "metrics.json", "run.log"):
+        assert (out / name).is_file(), name
+    assert len(read_tum(out / "trajectory.tum")) == n_frames
+    assert load_config(out / "config.yaml") == result_config(out)
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(mesh.vertices) > 1000 and mesh.has_vertex_colors()
+    graph = o3d.io.read_pose_graph(str(out / "pose_graph.json"))
+    assert len(graph.nodes) == result.metrics["tracking"]["keyframes"]
+    assert not list(out.glob(".*tmp*")), "temporary files left behind"
+    return json.loads((out / "metrics.json").read_text())
+
+
+def result_config(out: Path) -> SlamConfig:
+    return load_config(out / "config.yaml")
+
+
+def test_synthetic_room_end_to_end(room, tmp_path):
+    result = _run(room, tmp_path / "run")
+    metrics = _check_outputs(result, 45)
+    assert metrics["ate"]["rmse"] < 0.05
+    assert metrics["tracking"]["lost_frames"] == 0
+    assert "tracking" in metrics["time_s"] and "fusion" in metrics["time_s"]
+    assert metrics["versions"]["open3d"] == o3d.__version__
+    assert "Keyframe" not in (tmp_path / "run" / "run.log").read_text()  # a log, not a dump
+    assert "tracked 45 frames" in (tmp_path / "run" / "run.log").read_text()
+
+
+def test_same_config_same_trajectory(room, tmp_path):
+    a = _run(room, tmp_path / "a", "dataset.last=19")
+    b = _run(room, tmp_path / "b", "dataset.last=19")
+    np.testing.assert_array_equal(a.trajectory.poses, b.trajectory.poses)
+
+
+def test_zero_depth_frames_are_reported_and_skipped_in_fusion(room, tmp_path):
+    data = _copy(room, tmp_path / "data")
+    depth_files = sorted((data / "depth").glob("*.png"))
+    for path in depth_files[20:23]:
+        cv2.imwrite(str(path), np.zeros((240, 320), np.uint16))
+    result = _run(data, tmp_path / "run")
+    metrics = _check_outputs(result, 45)
+    assert metrics["tracking"]["statuses"].get("no_depth", 0) == 3
+    assert metrics["ate"]["rmse"] < 0.08
+
+
+def test_repeated_frame_and_dropped_frames(room, tmp_path):
+    data = _copy(room, tmp_path / "data")
+    _rewrite_list(data, "rgb.txt", lambda k, r: not 15 <= k < 25)  # a gap of 10 dropped frames
+    ds = open_dataset(data)
+    assert any("time gap" in p for p in ds.report.problems)
+    result = _run(data, tmp_path / "run")
+    _check_outputs(result, 35)
+    assert result.metrics["ate"]["rmse"] < 0.1
+
+
+def test_heavy_depth_noise_still_finishes(room, tmp_path):
+    data = _copy(room, tmp_path / "data")
+    rng = np.random.default_rng(0)
+    for path in sorted((data / "depth").glob("*.png")):
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        noisy = raw * (1 + rng.normal(0, 0.03, raw.shape)) * (rng.random(raw.shape) > 0.3)
+        cv2.imwrite(str(path), np.clip(noisy, 0, 65535).astype(np.uint16))
+    result = _run(data, tmp_path / "run")
+    _check_outputs(result, 45)
+    assert np.isfinite(result.metrics["ate"]["rmse"])
+
+
+def test_one_frame_is_a_clear_error_and_two_frames_work(room, tmp_path):
+    with pytest.raises(SlamError, match="at least 2"):
+        _run(room, tmp_path / "one", "dataset.last=0")
+    result = _run(room, tmp_path / "two", "dataset.last=1")
+    assert len(read_tum(tmp_path / "two" / "trajectory.tum")) == 2
+    assert (tmp_path / "two" / "metrics.json").is_file()
+    assert result.metrics["tracking"]["keyframes"] >= 1
+
+
+def test_sparse_real_keyframes_of_fr3_cabinet(data_dir, tmp_path):
+    config = load_config(None)
+    ds = open_dataset(data_dir / "tum_fr3_cabinet_keyframes", config.dataset)
+    result = run(ds, config, tmp_path / "run", progress=False)
+    metrics = _check_outputs(result, 58)
+    # 0.23 m and 17 degrees between frames, low texture: it must finish and say how it went.
+    assert sum(metrics["tracking"]["statuses"].values()) == 58
+    assert np.isfinite(metrics["ate"]["rmse"])
+
+
+def test_output_folder_is_never_inside_the_dataset(room, tmp_path):
+    with pytest.raises(SlamError, match="inside the dataset"):
+        check_out_dir(room / "out", room)
+    assert not str(default_out_dir(room, cwd=room)).startswith(str(room))
+    assert str(default_out_dir(room, cwd=tmp_path)).startswith(str(tmp_path))
