@@ -140,3 +140,28 @@ def test_output_folder_is_never_inside_the_dataset(room, tmp_path):
         check_out_dir(room / "out", room)
     assert not str(default_out_dir(room, cwd=room)).startswith(str(room))
     assert str(default_out_dir(room, cwd=tmp_path)).startswith(str(tmp_path))
+
+
+def test_interrupt_during_fusion_keeps_finished_outputs(room, tmp_path, monkeypatch):
+    from slam.backend import mapping
+
+    calls = {"n": 0}
+    original = mapping.TSDFMap.integrate
+
+    def interrupted(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(mapping.TSDFMap, "integrate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(room, tmp_path / "run", "dataset.last=19")
+    out = tmp_path / "run"
+    # Tracking and optimisation had finished: their outputs are complete and readable.
+    assert len(read_tum(out / "trajectory.tum")) == 20
+    assert len(o3d.io.read_pose_graph(str(out / "pose_graph.json")).nodes) >= 1
+    assert (out / "config.yaml").is_file() and "tracked 20 frames" in (out / "run.log").read_text()
+    # Fusion had not: no mesh and no half-written file.
+    assert not (out / "mesh.ply").exists()
+    assert not list(out.glob(".*tmp*"))
