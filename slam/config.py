@@ -8,10 +8,10 @@ defaults as YAML; every run folder gets the resolved config.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from slam.errors import ConfigError
 
@@ -134,6 +134,264 @@ class MappingConfig(_Closed):
     scale: float = Field(1.0, gt=0, le=1, description="image scale used for fusion (0.5: 640x480 -> 320x240)")
 
 
+class LoopEvalConfig(_Closed):
+    """How ground-truth loop pairs are defined and loop candidates are scored
+    (:mod:`slam.eval.loops`).
+
+    A pair of keyframes (i, j) is a ground-truth loop when both have a ground-truth pose, they are
+    more than ``exclusion_s`` apart in time, their camera centres are within ``radius`` and they
+    really see the same surfaces (view overlap of at least ``min_overlap``).
+    """
+
+    exclusion_s: float = Field(
+        10.0, ge=0, description="temporal exclusion window (s): pairs this close in time are never loops"
+    )
+    radius: float = Field(
+        4.0, gt=0,
+        description="camera centres must be within this distance (m). Measured: at head height two "
+                    "cameras facing each other only share view beyond ~3 m, so a smaller radius makes "
+                    "opposite-direction loops impossible by definition",
+    )
+    min_overlap: float = Field(
+        0.2, gt=0, le=1, description="view overlap (fraction of reprojected depth pixels seen) needed"
+    )
+    overlap_mode: Literal["min", "max"] = Field(
+        "min",
+        description="how the two directed overlaps (i in j, j in i) combine: 'min' (both must see "
+                    "each other, conservative) or 'max' (either)",
+    )
+    depth_tolerance: float = Field(
+        0.1, gt=0, lt=1, description="relative depth agreement of a reprojected point (0.1 = 10 %)"
+    )
+    stride: int = Field(4, ge=1, description="every stride-th pixel of the keyframe depth is reprojected")
+    angle_bins: tuple[tuple[float, float], ...] = Field(
+        ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, 180.0)),
+        description="view-angle bins (degrees, [lo, hi), the last one closed) for recall by view angle",
+    )
+
+    @field_validator("angle_bins")
+    @classmethod
+    def _check_angle_bins(cls, bins: tuple[tuple[float, float], ...]) -> tuple[tuple[float, float], ...]:
+        if not bins:
+            raise ValueError("at least one view-angle bin is needed")
+        previous_hi = 0.0
+        for lo, hi in bins:
+            if not 0.0 <= lo < hi <= 180.0:
+                raise ValueError(f"bin ({lo}, {hi}) must satisfy 0 <= lo < hi <= 180")
+            if lo < previous_hi:
+                raise ValueError(f"bins must be sorted and must not overlap, ({lo}, {hi}) does")
+            previous_hi = hi
+        return bins
+
+
+class HierarchicalConfig(_Closed):
+    """The paper's detector: KMeans + elbow -> sequences -> sequence descriptors -> sequence
+    graph -> frame pairs inside linked sequences (``slam.frontend.loops.hierarchical``)."""
+
+    seed: int = Field(0, description="seeds KMeans, PCA and the threshold sampling")
+    k_selection: Union[Literal["elbow", "silhouette"], int] = Field(
+        "elbow",
+        description="how K is chosen over k_min..k_max: 'elbow' (kneedle point of the inertia "
+                    "curve), 'silhouette' (best mean silhouette), or a fixed K",
+    )
+    k_min: int = Field(2, ge=1, description="smallest K tried")
+    k_max: int = Field(
+        20, ge=1, validate_default=True,
+        description="largest K tried (capped by the number of distinct keyframes)",
+    )
+    kmeans_n_init: int = Field(3, ge=1, description="k-means++ restarts per K")
+    selection_sample: int = Field(
+        4000, ge=10,
+        description="K is chosen on a seeded random sample of at most this many keyframes; "
+                    "the chosen K is then fitted on all of them",
+    )
+    minibatch_above: int = Field(
+        10000, ge=1, description="the final fit uses MiniBatchKMeans above this many keyframes"
+    )
+    max_gap: int = Field(
+        1, ge=0,
+        description="keyframes of other clusters allowed between two consecutive keyframes of "
+                    "one sequence (0: strictly consecutive)",
+    )
+    min_length: int = Field(1, ge=1, description="sequences shorter than this (keyframes) are dropped")
+    sequence_descriptor: Literal["seqvlad", "mean", "fixed"] = Field(
+        "seqvlad",
+        description="'seqvlad': one VLAD over all local features of the sequence; 'mean': mean "
+                    "of the frame global descriptors; 'fixed': sequences cut into chunks of "
+                    "fixed_length keyframes (the paper's ablation), each a SeqVLAD",
+    )
+    fixed_length: int = Field(5, ge=1, description="chunk length (keyframes) of 'fixed'")
+    pca_dim: Optional[int] = Field(
+        None, ge=1, description="PCA (seeded) of the sequence descriptors to this many dims; none = off"
+    )
+    sequence_threshold: float = Field(
+        0.5, ge=-1, le=1, description="t_s: sequences are linked at this descriptor cosine or more"
+    )
+    frame_threshold: float = Field(
+        0.3, ge=-1, le=1,
+        description="t_g: inside linked sequences, frame pairs at this global-descriptor cosine "
+                    "or more become candidates",
+    )
+    sequence_percentile: Optional[float] = Field(
+        None, ge=0, le=100,
+        description="if set, t_s = max(sequence_threshold, this percentile of the cosines of "
+                    "temporally separated sequence pairs)",
+    )
+    frame_percentile: Optional[float] = Field(
+        None, ge=0, le=100,
+        description="if set, t_g = max(frame_threshold, this percentile of the cosines of a "
+                    "seeded sample of temporally separated keyframe pairs)",
+    )
+    temporal_window_s: float = Field(
+        10.0, ge=0, description="pairs (and sequences) closer in time than this are not loops (s)"
+    )
+    max_pairs_per_link: Optional[int] = Field(
+        None, ge=1,
+        description="keep only the best n frame pairs of each linked sequence pair; none = all (the paper)",
+    )
+
+    @field_validator("k_selection")
+    @classmethod
+    def _fixed_k_positive(cls, value):
+        if isinstance(value, int) and value < 1:
+            raise ValueError("a fixed k_selection must be at least 1")
+        return value
+
+    @field_validator("k_max")
+    @classmethod
+    def _k_range(cls, value: int, info):
+        k_min = info.data.get("k_min")
+        if k_min is not None and value < k_min:
+            raise ValueError(f"k_max ({value}) is smaller than k_min ({k_min})")
+        return value
+
+
+class RetrievalConfig(_Closed):
+    """Brute-force retrieval: every keyframe against all earlier ones outside the temporal
+    window, top-k by global-descriptor cosine (``slam.frontend.loops.retrieval``)."""
+
+    top_k: int = Field(
+        1, ge=1,
+        description="candidates per query keyframe (1: the classic place-recognition top-1)",
+    )
+    similarity_threshold: float = Field(
+        0.5, ge=-1, le=1, description="a top-k match needs at least this cosine"
+    )
+    temporal_window_s: float = Field(10.0, ge=0, description="earlier keyframes closer than this are skipped (s)")
+    block_size: int = Field(1024, ge=1, description="query keyframes per block of the similarity product")
+
+
+class BowLoopConfig(_Closed):
+    """DBoW2-style bag of words (``slam.frontend.loops.bow``); defaults are DLoopDetector's."""
+
+    alpha: float = Field(
+        0.3, gt=0,
+        description="threshold on the normalised score eta = s(v_t, v_j) / s(v_t, v_t-1)",
+    )
+    min_normaliser: float = Field(
+        0.005, ge=0,
+        description="queries whose score against the previous keyframe is below this are "
+                    "skipped (DLoopDetector's min_nss_factor)",
+    )
+    top_k: int = Field(1, ge=1, description="candidates (islands, if grouped) per query keyframe")
+    temporal_window_s: float = Field(10.0, ge=0, description="earlier keyframes closer than this are skipped (s)")
+    island_gap: Optional[int] = Field(
+        3, ge=0,
+        description="group matches whose keyframes are at most this many keyframes apart into "
+                    "islands (DLoopDetector's max_intragroup_gap); none = no islands",
+    )
+
+
+class LoopsConfig(_Closed):
+    """Which loop-closure detector runs, and the config of each (``slam.frontend.loops``)."""
+
+    mode: str = Field("hierarchical", description="a name of slam.frontend.loops.LOOP_MODES")
+    hierarchical: HierarchicalConfig = HierarchicalConfig()
+    retrieval: RetrievalConfig = RetrievalConfig()
+    bow: BowLoopConfig = BowLoopConfig()
+
+    @field_validator("mode")
+    @classmethod
+    def _known_mode(cls, value: str) -> str:
+        # Imported here: the registry imports this module, and config loading must not pull
+        # the detectors in before they are needed.
+        from slam.frontend.loops import LOOP_MODES
+
+        if value not in LOOP_MODES:
+            raise ValueError(f"unknown loop mode {value!r}; known modes: {', '.join(LOOP_MODES)}")
+        return value
+
+
+class DescriptorConfig(_Closed):
+    """How keyframes are described for loop detection (``slam.frontend.descriptors``).
+
+    Local RootSIFT features, a VLAD vocabulary and a BoW vocabulary are always built (the loop
+    detectors use them whatever ``method`` is); ``method`` picks what the global descriptors are.
+    """
+
+    method: Literal["vlad", "cnn-gem", "bow"] = Field(
+        "vlad",
+        description="global descriptor: VLAD of RootSIFT, GeM-pooled CNN features (needs "
+                    "cnn_weights) or L2-normalised BoW tf-idf",
+    )
+    max_features: int = Field(1000, ge=1, description="RootSIFT features per keyframe (the strongest)")
+    vocabulary_size: int = Field(64, ge=2, description="VLAD visual words (VLAD dim = 128 * this)")
+    bow_vocabulary_size: int = Field(
+        1000, ge=2, description="BoW visual words (a flat k-means vocabulary; DBoW2 uses a tree)"
+    )
+    vocabulary_samples: int = Field(
+        50000, ge=100,
+        description="RootSIFT descriptors sampled from the run's keyframes to fit each vocabulary",
+    )
+    vocabulary_file: Optional[Path] = Field(
+        None,
+        description="an .npz from slam.frontend.descriptors.save_vocabulary_file: vocabularies "
+                    "loaded instead of fitted on the run's keyframes; none = fit them",
+    )
+    intra_normalise: bool = Field(True, description="VLAD: L2-normalise each word's residual sum")
+    power_normalise: bool = Field(True, description="VLAD: signed square root before the final L2")
+    pca_dim: Optional[int] = Field(
+        None, ge=1,
+        description="PCA-whiten the global descriptors to this many dims, fitted on the run's "
+                    "keyframes (at most keyframes - 1); none = off",
+    )
+    seed: int = Field(0, description="seeds the vocabulary sampling and k-means")
+    cnn_backbone: Literal["mobilenet_v2", "resnet50", "resnet101"] = Field(
+        "mobilenet_v2", description="cnn-gem: backbone, in torchvision's state-dict layout"
+    )
+    cnn_weights: Optional[Path] = Field(
+        None, description="cnn-gem: local file of the backbone's ImageNet weights (required)"
+    )
+    cnn_image_size: int = Field(320, ge=32, description="cnn-gem: images resized to this short side (px)")
+    gem_p: float = Field(3.0, gt=0, description="cnn-gem: generalised-mean pooling exponent (1 = average)")
+
+
+class VerifyConfig(_Closed):
+    """Loop-candidate verification: ASIFT matches -> PnP RANSAC on depth -> coloured ICP, and the
+    gates an edge must pass (:mod:`slam.frontend.verify`)."""
+
+    seed: int = Field(0, description="seeds the PnP RANSAC")
+    feature: Literal["asift", "rootsift", "sift"] = Field("asift", description="local features matched")
+    feature_scale: float = Field(1.0, gt=0, le=1, description="detect on the keyframe image scaled by this")
+    max_features: int = Field(4000, ge=0, description="strongest features kept per keyframe (0: all)")
+    ratio_test: float = Field(0.8, gt=0, le=1, description="Lowe's ratio, applied both ways (mutual)")
+    pnp_reprojection_px: float = Field(3.0, gt=0, description="RANSAC inlier threshold at keyframe scale")
+    min_inliers: int = Field(25, ge=6, description="PnP inliers needed")
+    min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="PnP inliers / matches with depth needed")
+    depth_max: float = Field(4.0, gt=0, description="depth used for the ICP clouds (m)")
+    icp_voxel: float = Field(0.01, gt=0, description="ICP point cloud voxel (m)")
+    icp_max_distance: float = Field(0.02, gt=0, description="ICP correspondence distance (m)")
+    icp_iterations: int = Field(30, ge=1)
+    min_fitness: float = Field(0.25, ge=0, le=1, description="ICP fitness (overlap fraction) needed")
+    max_rmse: float = Field(0.03, gt=0, description="ICP inlier RMSE allowed (m)")
+    max_icp_shift: float = Field(0.15, gt=0, description="ICP may move the PnP pose this far (m)")
+    max_icp_turn: float = Field(8.0, gt=0, description="... and turn it this much (deg)")
+    min_conditioning: float = Field(
+        1e-3, ge=0, description="smallest / largest eigenvalue of the information matrix: below it, "
+                                "the registration is degenerate (e.g. a single wall) and refused"
+    )
+
+
 class SlamConfig(_Closed):
     """The root config of a run."""
 
@@ -147,6 +405,10 @@ class SlamConfig(_Closed):
     tracking: TrackingConfig = TrackingConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     mapping: MappingConfig = MappingConfig()
+    verify: VerifyConfig = VerifyConfig()
+    descriptors: DescriptorConfig = DescriptorConfig()
+    loops: LoopsConfig = LoopsConfig()
+    loop_eval: LoopEvalConfig = LoopEvalConfig()
 
 
 def load_config(path: Path | None = None, overrides: list[str] | None = None) -> SlamConfig:

@@ -194,7 +194,7 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
     n = len(tracking.statuses)
     total = sum(timings.values())
     metrics: dict = {
-        "dataset": {"path": str(dataset.root), "layout": dataset.layout, "frames": n,
+        "dataset": {"path": str(Path(dataset.root).resolve()), "layout": dataset.layout, "frames": n,
                     "rate_hz": dataset.rate_hz},
         "tracking": {"keyframes": len(tracking.keyframes), "segments": tracking.segments,
                      "statuses": tracking.counts, "lost_frames": tracking.lost_frames},

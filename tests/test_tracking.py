@@ -99,6 +99,9 @@ def test_long_failure_starts_a_new_segment_with_a_weak_link(rpy60):
     assert "segment_link" in kinds
     link = out.links[kinds.index("segment_link")]
     assert np.all(link.information == 0)  # a guess carries no information of its own
+    # The new segment really tracks again (a fresh Open3D model must get frame ids from 0).
+    start = out.statuses.index("new_segment")
+    assert out.statuses[start + 1 : start + 4] == ["dense"] * 3, out.statuses[start:]
 
 
 def test_repeated_frame_is_tracked_as_no_motion(rpy60):

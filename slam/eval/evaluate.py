@@ -34,10 +34,9 @@ def find_ground_truth(run_dir: Path) -> Path:
     ``metrics.json`` (TUM layout), else SlamError asking for ``--gt``."""
     metrics_path = run_dir / "metrics.json"
     if metrics_path.is_file():
-        dataset = Path(json.loads(metrics_path.read_text()).get("dataset", {}).get("path", ""))
-        for name in ("groundtruth.txt",):
-            if (dataset / name).is_file():
-                return dataset / name
+        recorded = _read_metrics(metrics_path).get("dataset", {}).get("path", "")
+        if recorded and (Path(recorded) / "groundtruth.txt").is_file():
+            return Path(recorded) / "groundtruth.txt"
     raise SlamError(f"{run_dir}: no ground truth found for this run; pass --gt FILE (TUM format)")
 
 
@@ -74,8 +73,18 @@ def _rpe(estimate: Trajectory, gt: Trajectory, delta: float, unit: str, max_dt: 
     return {"translation_m": result.translation.to_dict(), "rotation_deg": result.rotation_deg.to_dict()}
 
 
+def _read_metrics(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SlamError(f"{path}: not a readable metrics file ({exc}); remove or repair it") from None
+    if not isinstance(data, dict):
+        raise SlamError(f"{path}: not a metrics file (expected a JSON object)")
+    return data
+
+
 def _merge_metrics(path: Path, update: dict) -> None:
-    data = json.loads(path.read_text()) if path.is_file() else {}
+    data = _read_metrics(path) if path.is_file() else {}
     data.update(update)
     atomic_write_text(path, json.dumps(data, indent=2))
 
@@ -121,7 +130,8 @@ def format_evaluation(metrics: dict) -> str:
     ]
     lines = [f"{'metric':<18}{'rmse':>9}{'mean':>9}{'median':>9}{'max':>9}{'n':>6}"]
     for label, s in rows:
-        lines.append(f"{label:<18}{s['rmse']:>9.4f}{s['mean']:>9.4f}{s['median']:>9.4f}{s['max']:>9.4f}{s['count']:>6d}")
+        cells = "".join(f"{'–':>9}" if s[k] is None else f"{s[k]:>9.4f}" for k in ("rmse", "mean", "median", "max"))
+        lines.append(f"{label:<18}{cells}{s['count']:>6d}")
     return "\n".join(lines)
 
 

@@ -1,14 +1,18 @@
 """Trajectory metrics: absolute trajectory error (ATE) and relative pose error (RPE).
 
-Definitions (they match evo's ``evo_ape tum -a`` and ``evo_rpe``):
+Definitions (checked against evo in tests/test_metrics.py; differences noted):
 - Association: each estimated pose is paired with the ground-truth pose nearest in time,
-  one-to-one, within ``max_dt`` seconds (default 20 ms).
+  one-to-one, within ``max_dt`` seconds (default 20 ms). evo lets two estimated poses share one
+  ground-truth pose across a gap in the ground truth; we keep only the closer one.
 - ATE: the estimate is aligned to the ground truth with the least-squares SE(3) transform
   (Umeyama 1991, no scale); the error of a pose is the norm of its translation residual, in
   metres; RMSE, mean, median, max and std are over the associated poses.
 - RPE: for pairs (i, k) of associated poses a fixed step apart — ``delta`` frames, or, by
   distance, the first pose at least ``delta`` metres of ground-truth path further — the error is
   ``inv(inv(G_i) G_k) inv(E_i) E_k``; translation part in metres, rotation part in degrees.
+  Every pose starts a pair: for delta > 1 frame this is evo_rpe's ``--all_pairs``; by
+  distance it matches evo's ``--all_pairs`` closely but not exactly (evo's default mode uses
+  far fewer, non-overlapping pairs).
 """
 
 from __future__ import annotations
@@ -50,7 +54,8 @@ class ErrorStats:
         )
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON-ready: NaN (no pairs to measure) becomes None, since JSON has no NaN."""
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()}
 
 
 def umeyama_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -162,17 +162,17 @@ class Tracker:
         )
         self._model_frames = 0
 
-    def _integrate(self, index: int, pose: np.ndarray) -> None:
+    def _integrate(self, pose: np.ndarray) -> None:
         cfg = self.config
         assert self._model is not None
-        self._model.update_frame_pose(index, o3c.Tensor(pose))
+        self._model.update_frame_pose(self._model_frames, o3c.Tensor(pose))
         self._model.integrate(self._frame, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier)
         self._model_frames += 1
 
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
         self._new_model(pose)
-        self._integrate(frame.index, pose)
+        self._integrate(pose)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
         self._last_keyframe_pose = None
@@ -192,7 +192,9 @@ class Tracker:
         guess, inliers = self._feature_guess(features)
         base = self._previous_pose @ (guess if guess is not None else self._velocity_for(dt))
         assert self._model is not None
-        self._model.update_frame_pose(frame.index, o3c.Tensor(base))
+        # Open3D's model counts frames from its own start: a fresh model given a first id of 2
+        # or more raycasts nothing (measured in 0.20), so ids are per model, not dataset indices.
+        self._model.update_frame_pose(self._model_frames, o3c.Tensor(base))
         self._model.synthesize_model_frame(
             self._raycast, 1000.0, cfg.depth_min, cfg.depth_max, cfg.trunc_voxel_multiplier,
             cfg.method == "hybrid",
@@ -221,7 +223,7 @@ class Tracker:
             return self._lost_step(frame, features, dt, fitness, inliers)
         self._lost = 0
         motion = np.linalg.inv(self._previous_pose) @ pose
-        self._integrate(frame.index, pose)
+        self._integrate(pose)
         self._remember(frame, features, pose, motion)
         return TrackStep(frame.index, pose, status, self.segment, fitness, inliers)
 

@@ -1,0 +1,73 @@
+"""Helpers shared by the benchmark scripts: where the data is, synthetic datasets, tables.
+
+Not a benchmark itself. The scripts import it as a sibling module (Python puts a script's own
+folder first on the module path), so nothing here edits ``sys.path``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def data_dir() -> Path:
+    """The local data folder: ``$SLAM_APP_DATA``, else ``../shared/data`` beside the repository
+    (the same rule as the tests' ``data_dir`` fixture)."""
+    return Path(os.environ.get("SLAM_APP_DATA", REPO_ROOT.parent / "shared" / "data"))
+
+
+def parse_synthetic(spec: str) -> tuple[str, int] | None:
+    """``synth:SCENE[:FRAMES]`` -> (scene, frames); None for anything else (a folder path)."""
+    if not spec.startswith("synth:"):
+        return None
+    parts = spec.split(":")
+    if len(parts) not in (2, 3) or not parts[1]:
+        raise SystemExit(f"bad synthetic dataset {spec!r}: use synth:SCENE or synth:SCENE:FRAMES")
+    return parts[1], int(parts[2]) if len(parts) == 3 else 300
+
+
+def render_synthetic(spec: str, folder: Path, width: int = 640, height: int = 480, seed: int = 0) -> Path:
+    """Render ``synth:SCENE[:FRAMES]`` into ``folder/SCENE_FRAMES`` (TUM layout) unless a
+    complete render is already there; returns the dataset folder."""
+    from slam.synth import render_dataset
+
+    scene, frames = parse_synthetic(spec)
+    out = folder / f"{scene}_{frames}_{width}x{height}_seed{seed}"
+    if (out / "synth.json").is_file():
+        return out
+    start = time.perf_counter()
+    result = render_dataset(out, scene, seed=seed, width=width, height=height, n_frames=frames,
+                            progress=False, overwrite=True)
+    print(f"# rendered {spec} -> {out} ({result.n_frames} frames, {time.perf_counter() - start:.1f} s)",
+          flush=True)
+    return out
+
+
+def machine_line() -> str:
+    """One line about the machine and its load, to print with every table."""
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    return (f"# {platform.node()}: {os.cpu_count()} CPUs, load average (1, 5, 15 min) {load}; "
+            f"python {platform.python_version()}; {time.strftime('%Y-%m-%d %H:%M:%S')}")
+
+
+def format_table(header: list[str], rows: list[list[object]]) -> str:
+    """A plain-text table (Markdown pipe syntax, so it can be pasted into benchmarks/README.md)."""
+    cells = [header] + [[_cell(v) for v in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in cells]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)
+
+
+def _cell(value: object) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        if value != value:  # NaN
+            return "nan"
+        return f"{value:.3f}" if abs(value) < 100 else f"{value:.0f}"
+    return str(value)

@@ -1,0 +1,599 @@
+"""Mode ``hierarchical``: the paper's hierarchical unsupervised topological loop detection.
+
+Five steps, each a function below:
+
+1. :func:`cluster_keyframes` — KMeans (k-means++, seeded) over the keyframe global
+   descriptors, K chosen over k_min..k_max by the elbow of the inertia curve
+   (:func:`elbow_k`, the "kneedle" point), by the best silhouette, or fixed.
+2. :func:`split_runs` / :func:`build_sequences` — every cluster is split into sequences,
+   maximal runs of temporally consecutive keyframes allowing ``max_gap`` keyframes of other
+   clusters in between; variable length; optionally cut into fixed-length chunks
+   (:func:`cut_fixed`, the paper's ablation) and short ones dropped.
+3. :func:`sequence_descriptors` — one descriptor per sequence: SeqVLAD (one VLAD over all
+   local features of the sequence), or the L2-normalised mean of its frames' global
+   descriptors; optionally PCA (:func:`reduce_pca`).
+4. :func:`sequence_graph` — sequences are linked when their descriptor cosine is >= t_s,
+   within and across clusters, unless their time spans are closer than the temporal window.
+5. :func:`frame_pairs` — inside every linked sequence pair, all frame pairs with global
+   cosine >= t_g outside the temporal window become candidates; a pair reached through
+   several links is kept once, with its highest score.
+
+Thresholds (defaults, for L2-normalised descriptors, cosine = dot):
+t_g = ``frame_threshold`` = 0.3 is deliberately lower than retrieval's 0.5: a frame pair here
+is only looked at because the two sequences around it were already linked, so a modest frame
+similarity (a revisit from another direction, a partial view) is enough, and verification
+decides. t_s = ``sequence_threshold`` = 0.5: a SeqVLAD sums the residuals of every feature seen
+along the sequence, so per-frame detection noise averages out and two passes through the same
+place score higher than any of their single frame pairs, while unrelated places do not gain.
+How they were set: on VLADs made from constructed local features (tests/test_loops.py, a real
+VLAD encoder: residuals to trained centres, signed square root, L2), unrelated sequences score
+below 0.15, sequence pairs of a revisit 0.5-0.8 (short sequences at the low end), and the frame
+pairs of an opposite-direction revisit 0.3-0.5, their aliased look-alikes 0.3-0.36; 0.5 / 0.3
+separate those. They are not yet calibrated on the project's real descriptors. Absolute
+thresholds move with the descriptor (vlad, cnn-gem, PCA or not) and, for SeqVLAD, with
+sequence length (a VLAD vocabulary whose centres are not the data's means gives every long
+sequence the same offset, so unrelated long sequences drift together), so both can be raised
+relatively: ``sequence_percentile`` / ``frame_percentile`` set the threshold to max(absolute
+value, that percentile of the cosines of temporally separated pairs), the frame one estimated
+on a seeded sample of pairs so nothing quadratic is built.
+
+Cost: KMeans on a bounded sample for the K range, then one fit (MiniBatchKMeans above
+``minibatch_above`` keyframes); sequences O(K); the sequence graph is S x S in blocks, S the
+number of sequences (much smaller than K when clusters are temporally coherent); frame pairs
+only inside linked sequences. No K x K keyframe matrix is ever built.
+
+Degenerate input never raises: 0 or 1 keyframe, fewer keyframes than k_min (one cluster),
+identical descriptors (K = 1), non-finite descriptors (rows left out, see
+``common.keyframe_table``), a single sequence, no links — each gives a note in the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+import numpy as np
+
+from slam.frontend.loops.common import DetectorOutput, KeyframeTable, block_rows, gc_paused, keyframe_table
+from slam.types import Keyframe, LoopCandidate
+
+if TYPE_CHECKING:
+    from slam.config import HierarchicalConfig
+
+log = logging.getLogger(__name__)
+
+# Random pairs drawn to estimate a percentile threshold.
+_PERCENTILE_SAMPLE = 200_000
+
+
+# --- step 1: clusters ----------------------------------------------------------------------
+
+def elbow_k(ks: Sequence[int], inertia: Sequence[float]) -> int:
+    """The elbow of an inertia curve (the "kneedle" point).
+
+    Both axes are normalised to [0, 1]; the elbow is the K whose normalised point lies
+    farthest from the straight line joining the curve's first and last points. Returns
+    ``ks[0]`` when the curve has fewer than 3 points or is a straight line (no elbow).
+    """
+    ks = np.asarray(ks, dtype=np.float64)
+    y = np.asarray(inertia, dtype=np.float64)
+    if len(ks) < 3 or np.ptp(y) <= 0 or np.ptp(ks) <= 0:
+        return int(ks[0])
+    x = (ks - ks[0]) / (ks[-1] - ks[0])
+    y = (y - y.min()) / np.ptp(y)
+    start, end = np.array([x[0], y[0]]), np.array([x[-1], y[-1]])
+    direction = (end - start) / np.linalg.norm(end - start)
+    rel = np.stack([x, y], axis=1) - start
+    distance = np.abs(rel[:, 0] * direction[1] - rel[:, 1] * direction[0])
+    if distance.max() < 1e-9:
+        return int(ks[0])
+    return int(ks[int(np.argmax(distance))])
+
+
+@dataclass
+class Clustering:
+    """Step 1's result. labels: (n,) int cluster of each input row (numbered by first
+    appearance in time); k: number of clusters; k_range: the K values tried; inertia: KMeans
+    inertia per K of k_range (on ``sample_size`` rows); selection: how K was chosen."""
+
+    labels: np.ndarray
+    k: int
+    k_range: list[int]
+    inertia: list[float]
+    selection: str
+    sample_size: int
+    notes: list[str] = field(default_factory=list)
+
+
+def _kmeans(x: np.ndarray, k: int, config: HierarchicalConfig, minibatch: bool = False, n_init: int | None = None):
+    """A seeded k-means++ fit on one thread.
+
+    One thread because KMeans' OpenMP threads spin-wait: on this 2-core machine shared with
+    other jobs (load 12) a 2000 x 64 fit took 1.8 s threaded and 0.15 s on one thread; one
+    thread also keeps the result independent of the core count.
+    """
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+    from sklearn.exceptions import ConvergenceWarning
+    from threadpoolctl import threadpool_limits
+
+    n_init = config.kmeans_n_init if n_init is None else n_init
+
+    if minibatch:
+        model = MiniBatchKMeans(n_clusters=k, init="k-means++", n_init=n_init,
+                                random_state=config.seed, batch_size=4096)
+    else:
+        model = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=config.seed)
+    with warnings.catch_warnings(), threadpool_limits(limits=1):
+        # Fewer distinct points than k: KMeans warns and returns duplicate centres; the
+        # caller counts the clusters actually used.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        model.fit(x)
+    return model
+
+
+def _n_distinct(x: np.ndarray, cap: int) -> int:
+    """Number of distinct rows of x, counted exactly up to ``cap``."""
+    rows = np.ascontiguousarray(x).view(np.dtype((np.void, x.dtype.itemsize * x.shape[1])))
+    return int(min(len(np.unique(rows.reshape(-1))), cap))
+
+
+def cluster_keyframes(x: np.ndarray, config: HierarchicalConfig) -> Clustering:
+    """Step 1: KMeans over global descriptors x (n, D) float32, K chosen per config.
+
+    K range = k_min..min(k_max, distinct rows of x). 'elbow' fits every K of the range (one
+    k-means++ start each) on a seeded sample of at most ``selection_sample`` rows and takes
+    :func:`elbow_k` of the inertia curve; 'silhouette' takes the K of best mean silhouette (sampled, seeded) on the
+    same fits; an int is used as K. The chosen K is then fitted on all rows. Labels are
+    renumbered by first appearance in row order, so they do not depend on KMeans' numbering.
+    """
+    n = len(x)
+    notes: list[str] = []
+    if n == 0:
+        return Clustering(np.zeros(0, dtype=np.int64), 0, [], [], "none", 0, ["no keyframes to cluster"])
+    distinct = _n_distinct(x, max(config.k_max, 2))
+    fixed = config.k_selection if isinstance(config.k_selection, int) else None
+    if n < config.k_min and fixed is None:
+        notes.append(f"{n} keyframe(s), fewer than k_min={config.k_min}: one cluster")
+        return Clustering(np.zeros(n, dtype=np.int64), 1, [1], [_inertia_one(x)], "too few keyframes", n, notes)
+    if distinct == 1:
+        notes.append("all global descriptors are identical: K = 1 (KMeans cannot split them)")
+        return Clustering(np.zeros(n, dtype=np.int64), 1, [1], [0.0], "identical descriptors", n, notes)
+    if fixed is not None:
+        k = min(fixed, distinct)
+        if k < fixed:
+            notes.append(f"fixed K={fixed} capped to {k}, the number of distinct descriptors")
+        if k > 1:
+            model = _kmeans(x, k, config, minibatch=n > config.minibatch_above)
+            labels, inertia = model.labels_, float(model.inertia_)
+        else:
+            labels, inertia = np.zeros(n, dtype=np.int64), _inertia_one(x)
+        return _finish(labels, [k], [inertia], f"fixed {fixed}", n, notes)
+    k_hi = min(config.k_max, distinct)
+    k_lo = min(config.k_min, k_hi)
+    if k_hi < config.k_max:
+        notes.append(f"K range capped to {k_lo}..{k_hi} by the number of distinct descriptors")
+    ks = list(range(k_lo, k_hi + 1))
+    rng = np.random.default_rng(config.seed)
+    sample = np.sort(rng.choice(n, config.selection_sample, replace=False)) if n > config.selection_sample else np.arange(n)
+    xs = x[sample]
+    # One k-means++ start per K for the curve (its shape is what counts); restarts for the final fit.
+    fits = {k: (_kmeans(xs, k, config, n_init=1) if k > 1 else None) for k in ks}
+    inertia = [float(fits[k].inertia_) if k > 1 else _inertia_one(xs) for k in ks]
+    if config.k_selection == "silhouette":
+        k = _best_silhouette(xs, ks, fits, config, notes)
+    else:
+        k = elbow_k(ks, inertia)
+        if len(ks) < 3:
+            notes.append(f"K range {ks} too short for an elbow: K = {k}")
+    if k == 1:
+        labels = np.zeros(n, dtype=np.int64)
+    else:
+        labels = _kmeans(x, k, config, minibatch=n > config.minibatch_above).labels_
+    return _finish(labels, ks, inertia, str(config.k_selection), len(sample), notes)
+
+
+def _inertia_one(x: np.ndarray) -> float:
+    return float(((x - x.mean(axis=0)) ** 2).sum()) if len(x) else 0.0
+
+
+def _best_silhouette(xs, ks, fits, config, notes) -> int:
+    from sklearn.metrics import silhouette_score
+
+    scores = {}
+    for k in ks:
+        if k < 2 or len(np.unique(fits[k].labels_)) < 2 or k >= len(xs):
+            continue
+        scores[k] = silhouette_score(xs, fits[k].labels_, sample_size=min(len(xs), 2000),
+                                     random_state=config.seed)
+    if not scores:
+        notes.append("silhouette undefined for this K range: K = 1")
+        return 1
+    return max(scores, key=lambda k: (scores[k], -k))
+
+
+def _finish(labels, ks, inertia, selection, sample_size, notes) -> Clustering:
+    labels = np.asarray(labels, dtype=np.int64)
+    _, first = np.unique(labels, return_index=True)
+    renumber = {int(labels[f]): new for new, f in enumerate(sorted(first))}
+    labels = np.array([renumber[int(v)] for v in labels], dtype=np.int64)
+    k = len(renumber)
+    return Clustering(labels, k, list(ks), list(inertia), selection, sample_size, notes)
+
+
+# --- step 2: sequences ---------------------------------------------------------------------
+
+def split_runs(positions: Sequence[int], max_gap: int) -> list[list[int]]:
+    """Split sorted time positions into maximal runs.
+
+    Two consecutive positions stay in one run when at most ``max_gap`` positions are missing
+    between them (difference <= max_gap + 1). [0, 1, 2, 5, 6, 9] with max_gap 1 ->
+    [[0, 1, 2], [5, 6], [9]]; with max_gap 2 -> one run.
+    """
+    positions = np.asarray(positions, dtype=np.int64)
+    if len(positions) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(positions) > max_gap + 1) + 1
+    return [chunk.tolist() for chunk in np.split(positions, breaks)]
+
+
+def cut_fixed(runs: list[list[int]], length: int) -> list[list[int]]:
+    """Cut every run into consecutive chunks of ``length`` items (the last chunk may be shorter)."""
+    return [run[s:s + length] for run in runs for s in range(0, len(run), length)]
+
+
+@dataclass
+class Sequences:
+    """Step 2's result, sequences numbered by start time. rows: per sequence, its input rows
+    in time order; cluster: (S,) cluster of each; t_start/t_end: (S,) time span (s)."""
+
+    rows: list[np.ndarray]
+    cluster: np.ndarray
+    t_start: np.ndarray
+    t_end: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def build_sequences(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
+                    config: HierarchicalConfig, notes: list[str]) -> Sequences:
+    """Step 2: split each cluster into sequences.
+
+    rows: (n,) input rows that were clustered, labels: (n,) their clusters. Gaps are counted in
+    keyframes of the whole time-ordered keyframe list (a keyframe left out for a bad
+    descriptor counts as a gap). ``sequence_descriptor == 'fixed'`` cuts every run into chunks
+    of ``fixed_length``; sequences shorter than ``min_length`` are dropped (noted).
+    """
+    found = []
+    for c in np.unique(labels):
+        members = rows[labels == c]
+        members = members[np.argsort(table.rank[members], kind="stable")]
+        by_rank = {int(table.rank[m]): int(m) for m in members}
+        runs = split_runs(sorted(by_rank), config.max_gap)
+        if config.sequence_descriptor == "fixed":
+            runs = cut_fixed(runs, config.fixed_length)
+        found.extend((int(c), np.array([by_rank[p] for p in run], dtype=np.int64)) for run in runs)
+    dropped = sum(1 for _, r in found if len(r) < config.min_length)
+    if dropped:
+        notes.append(f"{dropped} sequence(s) shorter than min_length={config.min_length} dropped")
+    found = [(c, r) for c, r in found if len(r) >= config.min_length]
+    found.sort(key=lambda cr: (table.rank[cr[1][0]], cr[0]))
+    return Sequences(
+        rows=[r for _, r in found],
+        cluster=np.array([c for c, _ in found], dtype=np.int64),
+        t_start=np.array([table.timestamps[r].min() for _, r in found], dtype=np.float64),
+        t_end=np.array([table.timestamps[r].max() for _, r in found], dtype=np.float64),
+    )
+
+
+# --- step 3: sequence descriptors ----------------------------------------------------------
+
+def sequence_descriptors(sequences: Sequences, descriptors: Any, global_descriptors: np.ndarray,
+                         method: str, notes: list[str]) -> np.ndarray:
+    """Step 3: (S, D_seq) float32 descriptor per sequence, rows L2-normalised.
+
+    'seqvlad' and 'fixed': ``descriptors.vlad.encode(concatenated local features of the
+    sequence's keyframes)``, the VLAD of every local feature seen along the sequence, whatever
+    its length (``vlad.encode_set(frames)``, the same without the copy, when the encoder has it). 'mean': the mean of the frames' global descriptors (rows of
+    ``global_descriptors``), L2-normalised. A sequence without local features (or whose VLAD
+    is not finite) gets a zero descriptor and is never linked (noted).
+    """
+    if len(sequences) == 0:
+        return np.zeros((0, global_descriptors.shape[1]), dtype=np.float32)
+    if method == "mean":
+        out = np.stack([global_descriptors[r].mean(axis=0) for r in sequences.rows]).astype(np.float32)
+    else:
+        local = descriptors.local_descriptors
+        # VladEncoder.encode_set(frames) == encode(concatenation), without the copy; plain
+        # encoders (any object with .encode) get the concatenation.
+        encode_set = getattr(descriptors.vlad, "encode_set", None)
+        encoded = []
+        for r in sequences.rows:
+            parts = [np.asarray(local[i], dtype=np.float32).reshape(-1, 128) for i in r]
+            v = encode_set(parts) if encode_set is not None else descriptors.vlad.encode(np.concatenate(parts, axis=0))
+            encoded.append(np.asarray(v, dtype=np.float32).reshape(-1))
+        out = np.stack(encoded)
+    bad = ~np.isfinite(out).all(axis=1)
+    out[bad] = 0.0
+    norms = np.linalg.norm(out, axis=1)
+    zero = norms <= 0
+    out[~zero] /= norms[~zero, None]
+    if zero.any():
+        notes.append(f"{int(zero.sum())} sequence(s) have an empty descriptor (no local features) and are never linked")
+    return out
+
+
+def reduce_pca(x: np.ndarray, dim: int, seed: int, notes: list[str]) -> np.ndarray:
+    """PCA (seeded, centred) of sequence descriptors x (S, D) to min(dim, S, D) dims, rows
+    re-normalised. Skipped (noted) with fewer than 2 sequences."""
+    from sklearn.decomposition import PCA
+
+    if len(x) < 2:
+        notes.append("PCA skipped: fewer than 2 sequences")
+        return x
+    n_components = min(dim, len(x), x.shape[1])
+    reduced = PCA(n_components=n_components, random_state=seed).fit_transform(x).astype(np.float32)
+    norms = np.linalg.norm(reduced, axis=1)
+    reduced[norms > 0] /= norms[norms > 0, None]
+    return reduced
+
+
+# --- step 4: sequence graph ----------------------------------------------------------------
+
+def time_gap(start_a, end_a, start_b, end_b):
+    """Seconds between two time spans (0 when they overlap); works on arrays."""
+    return np.maximum(0.0, np.maximum(start_b - end_a, start_a - end_b))
+
+
+def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
+                   temporal_window_s: float) -> list[tuple[int, int, float]]:
+    """Step 4: edges (a, b, cosine) with a < b, for every sequence pair whose descriptor
+    cosine is >= threshold and whose time spans are more than ``temporal_window_s`` apart
+    (temporally adjacent or overlapping sequences are one passage, not a loop). Within and
+    across clusters alike. Computed in blocks of rows, so memory is bounded.
+    """
+    s = len(desc)
+    edges = []
+    step = block_rows(s, s)
+    for start in range(0, s, step):
+        stop = min(s, start + step)
+        sims = desc[start:stop] @ desc.T
+        a = np.arange(start, stop)[:, None]
+        b = np.arange(s)[None, :]
+        gap = time_gap(sequences.t_start[a], sequences.t_end[a], sequences.t_start[b], sequences.t_end[b])
+        ok = (b > a) & (sims >= threshold) & (gap > temporal_window_s)
+        for ra, cb in zip(*np.nonzero(ok)):
+            edges.append((int(start + ra), int(cb), float(sims[ra, cb])))
+    return edges
+
+
+# --- step 5: frame pairs -------------------------------------------------------------------
+
+def frame_pairs(edges: list[tuple[int, int, float]], sequences: Sequences, table: KeyframeTable,
+                threshold: float, temporal_window_s: float, max_pairs_per_link: int | None = None):
+    """Step 5: frame pairs inside linked sequences.
+
+    For every edge (a, b, s), every (row in a, row in b) with global cosine >= threshold and
+    more than ``temporal_window_s`` apart. Returns arrays (row_i, row_j, score, edge index),
+    row_i having the smaller keyframe id, one entry per pair: a pair reached through several
+    edges keeps its highest score (ties: the first edge).
+    """
+    g = table.global_descriptors
+    parts = []
+    for e, (a, b, _) in enumerate(edges):
+        ra, rb = sequences.rows[a], sequences.rows[b]
+        sims = g[ra] @ g[rb].T
+        dt = np.abs(table.timestamps[ra][:, None] - table.timestamps[rb][None, :])
+        ia, ib = np.nonzero((sims >= threshold) & (dt > temporal_window_s))
+        score = sims[ia, ib]
+        if max_pairs_per_link is not None and len(score) > max_pairs_per_link:
+            keep = np.argsort(-score, kind="stable")[:max_pairs_per_link]
+            ia, ib, score = ia[keep], ib[keep], score[keep]
+        parts.append((ra[ia], rb[ib], score, np.full(len(score), e, dtype=np.int64)))
+    if not parts:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0, dtype=np.float32), empty
+    row_a, row_b, score, edge = (np.concatenate(p) for p in zip(*parts))
+    swap = table.ids[row_a] > table.ids[row_b]
+    row_i = np.where(swap, row_b, row_a)
+    row_j = np.where(swap, row_a, row_b)
+    # Sort by pair, best score first within a pair, then keep the first of each pair.
+    order = np.lexsort((edge, -score, row_j, row_i))
+    row_i, row_j, score, edge = row_i[order], row_j[order], score[order], edge[order]
+    first = np.ones(len(row_i), dtype=bool)
+    first[1:] = (row_i[1:] != row_i[:-1]) | (row_j[1:] != row_j[:-1])
+    return row_i[first], row_j[first], score[first], edge[first]
+
+
+# --- thresholds ----------------------------------------------------------------------------
+
+def percentile_threshold(x: np.ndarray, times_start: np.ndarray, times_end: np.ndarray,
+                         percentile: float, temporal_window_s: float, seed: int) -> float | None:
+    """The ``percentile`` of the cosines between rows of x (unit rows) over temporally separated
+    pairs; all pairs when there are few, else a seeded sample of pairs. None if no pair."""
+    n = len(x)
+    if n < 2:
+        return None
+    if n * (n - 1) // 2 <= _PERCENTILE_SAMPLE:
+        a, b = np.triu_indices(n, k=1)
+    else:
+        rng = np.random.default_rng(seed)
+        a = rng.integers(0, n, _PERCENTILE_SAMPLE)
+        b = rng.integers(0, n, _PERCENTILE_SAMPLE)
+    keep = (a != b) & (time_gap(times_start[a], times_end[a], times_start[b], times_end[b]) > temporal_window_s)
+    if not keep.any():
+        return None
+    a, b = a[keep], b[keep]
+    sims = np.einsum("ij,ij->i", x[a], x[b])
+    return float(np.percentile(sims, percentile))
+
+
+def _threshold(absolute: float, percentile: float | None, x, t0, t1, config, name, notes) -> float:
+    if percentile is None:
+        return float(absolute)
+    relative = percentile_threshold(x, t0, t1, percentile, config.temporal_window_s, config.seed)
+    if relative is None:
+        notes.append(f"{name} percentile threshold undefined (no temporally separated pair): using {absolute:g}")
+        return float(absolute)
+    return float(max(absolute, relative))
+
+
+# --- the detector --------------------------------------------------------------------------
+
+def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: HierarchicalConfig) -> DetectorOutput:
+    """Run the five steps (module docstring) on K keyframes and their descriptors.
+
+    descriptors: KeyframeDescriptors — ``global_descriptors`` (K, D) float32 for clustering and
+    frame pairs, ``local_descriptors`` (K arrays (N_i, 128)) and ``vlad.encode`` for SeqVLAD.
+    Candidates: why = {"mode": "hierarchical", "sequences": (seq of i, seq of j), "clusters":
+    (cluster of i, cluster of j), "sequence_similarity": s}, score = frame cosine. The
+    topology dict (see :func:`topology_dict`) is returned even when there are no candidates.
+    """
+    notes: list[str] = []
+    if len(keyframes) == 0:
+        notes.append("no keyframes: nothing to cluster")
+        return DetectorOutput([], _empty_topology(config), notes)
+    table = keyframe_table(keyframes, descriptors, notes)
+    rows = np.flatnonzero(table.valid)
+    if len(rows) < 2:
+        notes.append(f"{len(rows)} usable keyframe(s): no loop possible")
+    clustering = cluster_keyframes(table.global_descriptors[rows], config)
+    notes.extend(clustering.notes)
+    sequences = build_sequences(table, rows, clustering.labels, config, notes) if len(rows) else \
+        Sequences([], np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    if len(sequences) == 1:
+        notes.append("a single sequence: the traversal never leaves and comes back, no loop to link")
+    desc = sequence_descriptors(sequences, descriptors, table.global_descriptors,
+                                config.sequence_descriptor, notes)
+    if config.pca_dim is not None:
+        desc = reduce_pca(desc, config.pca_dim, config.seed, notes)
+    t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc,
+                     sequences.t_start, sequences.t_end, config, "sequence", notes)
+    edges = sequence_graph(desc, sequences, t_s, config.temporal_window_s)
+    t_g = _threshold(config.frame_threshold, config.frame_percentile, table.global_descriptors[rows],
+                     table.timestamps[rows], table.timestamps[rows], config, "frame", notes)
+    row_i, row_j, score, edge = frame_pairs(edges, sequences, table, t_g, config.temporal_window_s,
+                                            config.max_pairs_per_link)
+    # Best first, so that detect_loops' final sort finds the list already in order.
+    order = np.lexsort((table.ids[row_j], table.ids[row_i], -score))
+    row_i, row_j, score, edge = row_i[order], row_j[order], score[order], edge[order]
+    seq_of = np.full(len(table), -1, dtype=np.int64)
+    for s, rs in enumerate(sequences.rows):
+        seq_of[rs] = s
+    cluster = sequences.cluster.tolist()
+    ids = table.ids.tolist()
+    candidates = []
+    # frame_pairs already puts the smaller keyframe id first.
+    with gc_paused():
+        for ri, rj, sc, e, si, sj in zip(row_i.tolist(), row_j.tolist(), score.tolist(), edge.tolist(),
+                                         seq_of[row_i].tolist(), seq_of[row_j].tolist()):
+            why = {"mode": "hierarchical", "sequences": (si, sj), "clusters": (cluster[si], cluster[sj]),
+                   "sequence_similarity": edges[e][2]}
+            candidates.append(LoopCandidate(ids[ri], ids[rj], sc, why))
+    if len(sequences) > 1 and not edges:
+        notes.append(f"no sequence pair reaches t_s={t_s:.3g} outside the {config.temporal_window_s:g} s window")
+    elif edges and not candidates:
+        notes.append(f"{len(edges)} linked sequence pair(s), but no frame pair reaches t_g={t_g:.3g}")
+    topology = topology_dict(table, rows, clustering, sequences, edges, config, t_s, t_g)
+    log.debug("hierarchical: K=%d, %d sequences, %d links, %d candidates",
+              clustering.k, len(sequences), len(edges), len(candidates))
+    return DetectorOutput(candidates, topology, notes)
+
+
+def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering, sequences: Sequences,
+                  edges: list[tuple[int, int, float]], config: HierarchicalConfig,
+                  t_s: float, t_g: float) -> dict:
+    """The JSON-serialisable topology (written as topology.json).
+
+    {"k", "k_selection", "inertia" (per K of "k_range", on "inertia_sample_size" keyframes),
+    "k_range", "keyframe_ids" (input order), "clusters": [[keyframe ids] per cluster],
+    "sequences": [{"id", "cluster", "keyframes", "t_start", "t_end"}], "graph_edges":
+    [{"a", "b", "similarity"}] (sequence ids), "thresholds": {"sequence", "frame",
+    "temporal_window_s", "sequence_descriptor"}}. Only plain ints, floats, strings and lists.
+    """
+    ids = table.ids
+    clusters = [[int(ids[r]) for r in sorted(rows[clustering.labels == c], key=lambda r: table.rank[r])]
+                for c in range(clustering.k)]
+    return {
+        "k": int(clustering.k),
+        "k_selection": str(clustering.selection),
+        "inertia": [float(v) for v in clustering.inertia],
+        "k_range": [int(k) for k in clustering.k_range],
+        "inertia_sample_size": int(clustering.sample_size),
+        "keyframe_ids": [int(i) for i in ids],
+        "clusters": clusters,
+        "sequences": [
+            {"id": s, "cluster": int(sequences.cluster[s]), "keyframes": [int(ids[r]) for r in rs],
+             "t_start": float(sequences.t_start[s]), "t_end": float(sequences.t_end[s])}
+            for s, rs in enumerate(sequences.rows)
+        ],
+        "graph_edges": [{"a": int(a), "b": int(b), "similarity": float(sim)} for a, b, sim in edges],
+        "thresholds": {"sequence": float(t_s), "frame": float(t_g),
+                       "temporal_window_s": float(config.temporal_window_s),
+                       "sequence_descriptor": config.sequence_descriptor},
+    }
+
+
+def _empty_topology(config: HierarchicalConfig) -> dict:
+    return {"k": 0, "k_selection": str(config.k_selection), "inertia": [], "k_range": [],
+            "inertia_sample_size": 0, "keyframe_ids": [], "clusters": [], "sequences": [],
+            "graph_edges": [],
+            "thresholds": {"sequence": float(config.sequence_threshold), "frame": float(config.frame_threshold),
+                           "temporal_window_s": float(config.temporal_window_s),
+                           "sequence_descriptor": config.sequence_descriptor}}
+
+
+# --- picture -------------------------------------------------------------------------------
+
+def plot_topology(positions: np.ndarray, topology: dict, path: Path | str) -> Path:
+    """Top view of the trajectory: keyframes coloured by cluster, sequence-graph edges drawn
+    between sequence centroids. Written atomically as PNG (or the suffix's format).
+
+    positions: (K, 3) camera centres in the world frame (metres), row k = keyframe
+    ``topology["keyframe_ids"][k]``. The view drops the world axis of least spread, so it is a
+    top view whichever axis the dataset calls up.
+    """
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from slam.io.atomic import atomic_path
+    from matplotlib.figure import Figure
+
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    ids = topology.get("keyframe_ids", [])
+    if len(ids) != len(positions):
+        raise ValueError(f"plot_topology: {len(positions)} positions for {len(ids)} keyframes")
+    row_of = {int(i): r for r, i in enumerate(ids)}
+    axes = np.sort(np.argsort(positions.std(axis=0))[1:]) if len(positions) else np.array([0, 1])
+    xy = positions[:, axes]
+    fig = Figure(figsize=(7, 6), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(xy[:, 0], xy[:, 1], color="0.8", linewidth=0.8, zorder=1)
+    cmap = matplotlib.colormaps["tab20"]
+    for c, members in enumerate(topology.get("clusters", [])):
+        rows = [row_of[i] for i in members if i in row_of]
+        ax.scatter(xy[rows, 0], xy[rows, 1], s=10, color=cmap(c % 20), label=f"cluster {c}", zorder=2)
+    centroid = {}
+    for seq in topology.get("sequences", []):
+        rows = [row_of[i] for i in seq["keyframes"] if i in row_of]
+        if rows:
+            centroid[seq["id"]] = xy[rows].mean(axis=0)
+    for edge in topology.get("graph_edges", []):
+        if edge["a"] in centroid and edge["b"] in centroid:
+            a, b = centroid[edge["a"]], centroid[edge["b"]]
+            ax.plot([a[0], b[0]], [a[1], b[1]], color="crimson", linewidth=0.8, alpha=0.6, zorder=3)
+    names = "xyz"
+    ax.set_xlabel(f"{names[axes[0]]} (m)")
+    ax.set_ylabel(f"{names[axes[1]]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"topology: K={topology.get('k')}, {len(topology.get('sequences', []))} sequences, "
+                 f"{len(topology.get('graph_edges', []))} sequence links")
+    if 0 < len(topology.get("clusters", [])) <= 12:
+        ax.legend(fontsize=7, loc="best", markerscale=1.5)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=Path(path).suffix.lstrip(".") or "png")
+    return Path(path)

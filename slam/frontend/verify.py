@@ -1,0 +1,194 @@
+"""Loop verification: a candidate becomes a LoopEdge only after geometry agrees.
+
+For a candidate (i, j):
+1. affine-invariant keypoints (ASIFT: ``cv2.AffineFeature`` over SIFT) of both keyframes,
+   computed once per keyframe and cached — ASIFT costs ~0.3 s at 320x240, so it runs only
+   for keyframes that are loop candidates;
+2. FLANN matching with Lowe's ratio test and a mutual check;
+3. the matched keypoints of i back-projected with i's depth, and PnP with LO-RANSAC
+   (pycolmap ``estimate_and_refine_absolute_pose``; COLMAP puts pixel centres at +0.5, so
+   the principal point and the points are both shifted by half a pixel);
+4. coloured ICP of the two RGB-D point clouds from the PnP pose (point-to-plane alone slides
+   along walls), and its 6x6 information matrix;
+5. gates: inlier count and ratio, ICP fitness and RMSE, how far ICP moved the PnP pose, and
+   the conditioning of the information matrix (a degenerate view — one wall — is refused).
+
+The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
+:class:`Rejection` naming the gate that failed; rejections are counted, never silent.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pycolmap
+
+from slam.config import VerifyConfig
+from slam.frontend.features import extract
+from slam.frontend.tracking import backproject, rotation_angle_deg
+from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Features:
+    keypoints: np.ndarray  # (N, 2) pixels at keyframe scale
+    descriptors: np.ndarray  # (N, 128) float32
+
+
+@dataclass
+class Verifier:
+    """Verifies candidates between keyframes; caches features and point clouds per keyframe."""
+
+    keyframes: list[Keyframe]
+    config: VerifyConfig
+    _features: dict[int, _Features] = field(default_factory=dict)
+    _clouds: dict[int, o3d.geometry.PointCloud] = field(default_factory=dict)
+    rejections: dict[str, int] = field(default_factory=dict)
+
+    def verify(self, candidate: LoopCandidate) -> Union[LoopEdge, Rejection]:
+        """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection."""
+        i, j = candidate.i, candidate.j
+        result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
+        if isinstance(result, Rejection):
+            gate = result.reason.split(":")[0]
+            self.rejections[gate] = self.rejections.get(gate, 0) + 1
+        return result
+
+    # -- steps ----------------------------------------------------------------------------------
+    def features(self, keyframe: Keyframe) -> _Features:
+        cached = self._features.get(keyframe.id)
+        if cached is None:
+            cfg = self.config
+            rgb = keyframe.rgb
+            if cfg.feature_scale != 1.0:
+                size = (int(round(rgb.shape[1] * cfg.feature_scale)), int(round(rgb.shape[0] * cfg.feature_scale)))
+                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+            uv, desc = extract(rgb, kind=cfg.feature, max_features=cfg.max_features)
+            if cfg.feature_scale != 1.0 and len(uv):
+                uv = (uv + 0.5) / cfg.feature_scale - 0.5
+            cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
+            self._features[keyframe.id] = cached
+        return cached
+
+    def _verify(self, kf_i: Keyframe, kf_j: Keyframe, score: float) -> Union[LoopEdge, Rejection]:
+        cfg = self.config
+        fi, fj = self.features(kf_i), self.features(kf_j)
+        pairs = match_descriptors(fi.descriptors, fj.descriptors, cfg.ratio_test)
+        stats: dict = {"matches": len(pairs)}
+        if len(pairs) < cfg.min_inliers:
+            return Rejection(kf_i.id, kf_j.id, f"matches: {len(pairs)} < {cfg.min_inliers}", stats)
+        points3d, used = backproject(fi.keypoints[pairs[:, 0]], kf_i.depth, kf_i.intrinsics)
+        points2d = fj.keypoints[pairs[used, 1]]
+        if len(points3d) < cfg.min_inliers:
+            return Rejection(kf_i.id, kf_j.id, f"matches with depth: {len(points3d)} < {cfg.min_inliers}", stats)
+        pnp = solve_pnp(points2d, points3d, kf_j, cfg)
+        if pnp is None:
+            return Rejection(kf_i.id, kf_j.id, "pnp: no pose found", stats)
+        T_j_i, inliers = pnp
+        stats.update(inliers=inliers, inlier_ratio=inliers / len(points3d))
+        if inliers < cfg.min_inliers or inliers / len(points3d) < cfg.min_inlier_ratio:
+            return Rejection(kf_i.id, kf_j.id, f"inliers: {inliers} ({inliers / len(points3d):.0%})", stats)
+        T_ij_pnp = np.linalg.inv(T_j_i)
+
+        source, target = self._cloud(kf_j), self._cloud(kf_i)
+        if len(source.points) < 100 or len(target.points) < 100:
+            return Rejection(kf_i.id, kf_j.id, "icp: too little depth", stats)
+        try:
+            icp = self._coloured_icp(source, target, T_ij_pnp)
+        except RuntimeError as exc:
+            return Rejection(kf_i.id, kf_j.id, f"icp: {str(exc).splitlines()[0][:120]}", stats)
+        T_ij = np.asarray(icp.transformation)
+        correction = np.linalg.inv(T_ij_pnp) @ T_ij
+        stats.update(fitness=float(icp.fitness), rmse=float(icp.inlier_rmse),
+                     icp_shift_m=float(np.linalg.norm(correction[:3, 3])),
+                     icp_turn_deg=rotation_angle_deg(correction[:3, :3]))
+        if icp.fitness < cfg.min_fitness:
+            return Rejection(kf_i.id, kf_j.id, f"fitness: {icp.fitness:.2f} < {cfg.min_fitness}", stats)
+        if icp.inlier_rmse > cfg.max_rmse:
+            return Rejection(kf_i.id, kf_j.id, f"rmse: {icp.inlier_rmse:.3f} > {cfg.max_rmse}", stats)
+        if stats["icp_shift_m"] > cfg.max_icp_shift or stats["icp_turn_deg"] > cfg.max_icp_turn:
+            return Rejection(kf_i.id, kf_j.id, "icp moved the pnp pose: "
+                             f"{stats['icp_shift_m']:.3f} m, {stats['icp_turn_deg']:.1f} deg", stats)
+        information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
+            source, target, cfg.icp_max_distance, T_ij
+        )
+        eig = np.linalg.eigvalsh(information)
+        conditioning = float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
+        stats["conditioning"] = conditioning
+        if conditioning < cfg.min_conditioning:
+            return Rejection(kf_i.id, kf_j.id, f"degenerate: conditioning {conditioning:.1e}", stats)
+        return LoopEdge(kf_i.id, kf_j.id, T_ij, information, score, stats)
+
+    def _coloured_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                      init: np.ndarray):
+        """Coloured ICP from ``init`` at ``icp_voxel``. (Coarse-to-fine passes at 4x/2x the voxel
+        diverged on the synthetic room's far, noisy depth; PnP already starts within ~1 cm.)"""
+        cfg = self.config
+        return o3d.pipelines.registration.registration_colored_icp(
+            source, target, cfg.icp_max_distance, init,
+            o3d.pipelines.registration.TransformationEstimationForColoredICP(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations),
+        )
+
+    def _cloud(self, keyframe: Keyframe) -> o3d.geometry.PointCloud:
+        cached = self._clouds.get(keyframe.id)
+        if cached is None:
+            cfg = self.config
+            k = keyframe.intrinsics
+            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                o3d.geometry.Image(np.ascontiguousarray(keyframe.rgb)),
+                o3d.geometry.Image(np.ascontiguousarray(keyframe.depth.astype(np.float32))),
+                depth_scale=1.0, depth_trunc=cfg.depth_max, convert_rgb_to_intensity=False,
+            )
+            camera = o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+            cloud = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, camera)
+            cloud = cloud.voxel_down_sample(cfg.icp_voxel)
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.icp_voxel * 4, max_nn=30))
+            self._clouds[keyframe.id] = cloud
+            cached = cloud
+        return cached
+
+
+def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
+    """(M, 2) index pairs (into a, into b) that pass Lowe's ratio test both ways (mutual)."""
+    if len(a) < 2 or len(b) < 2:
+        return np.zeros((0, 2), dtype=int)
+    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    forward = flann.knnMatch(a, b, k=2)
+    backward = flann.knnMatch(b, a, k=2)
+
+    def good(matches):
+        return {m[0].queryIdx: m[0].trainIdx for m in matches if len(m) == 2 and m[0].distance < ratio * m[1].distance}
+
+    ab, ba = good(forward), good(backward)
+    pairs = [(q, t) for q, t in ab.items() if ba.get(t) == q]
+    return np.array(pairs, dtype=int).reshape(-1, 2)
+
+
+def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, keyframe: Keyframe,
+              config: VerifyConfig) -> Optional[tuple[np.ndarray, int]]:
+    """T_cam_points (4x4) and inlier count from 2-D pixels (OpenCV convention) of ``keyframe``
+    and 3-D points, by pycolmap's LO-RANSAC + refinement; None when no pose is found."""
+    k = keyframe.intrinsics
+    # COLMAP's pixel centres are at +0.5 from OpenCV's: shift the camera and the points alike.
+    camera = pycolmap.Camera(model="PINHOLE", width=k.width, height=k.height,
+                             params=[k.fx, k.fy, k.cx + 0.5, k.cy + 0.5])
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = config.pnp_reprojection_px
+    options.ransac.random_seed = config.seed
+    result = pycolmap.estimate_and_refine_absolute_pose(
+        np.ascontiguousarray(points2d + 0.5, dtype=np.float64),
+        np.ascontiguousarray(points3d, dtype=np.float64), camera, options,
+    )
+    if result is None:
+        return None
+    pose = np.eye(4)
+    pose[:3, :] = result["cam_from_world"].matrix()
+    return pose, int(result["num_inliers"])

@@ -1,0 +1,630 @@
+"""Loop-closure detectors (slam.frontend.loops) on small constructed inputs.
+
+The descriptors are fakes with the fields of ``slam.frontend.descriptors.KeyframeDescriptors``.
+Where the global descriptors are VLADs, they are computed from the fake local features by
+:class:`FakeVlad` (a real VLAD: nearest centre, residual sums, signed square root, L2), the
+same encoder that makes the SeqVLADs, so frame and sequence similarities stay consistent.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import yaml
+from sklearn.cluster import KMeans
+
+from slam.config import (BowLoopConfig, HierarchicalConfig, LoopsConfig, RetrievalConfig, SlamConfig,
+                         dump_config, load_config)
+from slam.errors import ConfigError, SlamError
+from slam.frontend.loops import LOOP_MODES, DetectionResult, detect_loops
+from slam.frontend.loops import bow as bow_mode
+from slam.frontend.loops import hierarchical as hier
+from slam.frontend.loops.common import keyframe_table
+from slam.types import Intrinsics, Keyframe
+
+_INTRINSICS = Intrinsics(4, 4, 1.0, 1.0, 2.0, 2.0)
+_RGB = np.zeros((1, 1, 3), np.uint8)
+_DEPTH = np.zeros((1, 1), np.float32)
+
+
+def make_keyframes(timestamps) -> list[Keyframe]:
+    return [Keyframe(id=k, frame_index=k, timestamp=float(t), pose=np.eye(4), rgb=_RGB, depth=_DEPTH,
+                     intrinsics=_INTRINSICS) for k, t in enumerate(timestamps)]
+
+
+class FakeVlad:
+    """VLAD over fixed centres (C, 128): residual sums per centre, signed sqrt, L2; zero if empty."""
+
+    def __init__(self, centres):
+        self.centres = np.asarray(centres, np.float32)
+        self.calls = 0
+
+    def encode(self, local):
+        self.calls += 1
+        local = np.asarray(local, np.float32).reshape(-1, 128)
+        out = np.zeros_like(self.centres)
+        if len(local):
+            nearest = ((local[:, None, :] - self.centres[None]) ** 2).sum(-1).argmin(1)
+            np.add.at(out, nearest, local - self.centres[nearest])
+        out = (np.sign(out) * np.sqrt(np.abs(out))).reshape(-1)
+        norm = np.linalg.norm(out)
+        return out / norm if norm > 0 else out
+
+
+class FakeBow:
+    """tf-idf over W words (idf = 1), L1-normalised; DBoW2's L1 score."""
+
+    def __init__(self, n_words):
+        self.idf = np.ones(n_words)
+
+    def vector(self, words):
+        v = np.bincount(np.asarray(words, np.int64), minlength=len(self.idf)).astype(np.float64) * self.idf
+        return v / v.sum() if v.sum() > 0 else v
+
+    def score(self, v1, v2):
+        return 1.0 - 0.5 * np.abs(v1 - v2).sum()
+
+
+@dataclass
+class FakeDescriptors:
+    method: str
+    global_descriptors: np.ndarray
+    local_descriptors: list
+    keypoints: list
+    vlad: object
+    words: list
+    bow: object
+
+
+class FeatureWorld:
+    """A bank of local features: feature f = centre[w] + 0.5 * random unit offset, observed
+    with a little noise, so VLAD residuals are specific to the feature."""
+
+    def __init__(self, seed: int, n_centres: int = 4):
+        self.rng = np.random.default_rng(seed)
+        centres = self.rng.normal(size=(n_centres, 128))
+        self.centres = 2.0 * centres / np.linalg.norm(centres, axis=1, keepdims=True)
+        self.vlad = FakeVlad(self.centres)
+        self.bank: list[np.ndarray] = []
+
+    def new(self, n: int) -> list[int]:
+        start = len(self.bank)
+        for _ in range(n):
+            u = self.rng.normal(size=128)
+            self.bank.append(self.centres[self.rng.integers(len(self.centres))] + 0.5 * u / np.linalg.norm(u))
+        return list(range(start, start + n))
+
+    def descriptors(self, seen: list[list[int]]) -> FakeDescriptors:
+        local = []
+        for ids in seen:
+            d = np.array([self.bank[i] for i in ids]).reshape(-1, 128)
+            local.append((d + 0.01 * self.rng.normal(size=d.shape)).astype(np.float32))
+        g = np.stack([self.vlad.encode(d) for d in local]).astype(np.float32)
+        return FakeDescriptors("vlad", g, local, [np.zeros((len(d), 2)) for d in local], self.vlad,
+                               [np.asarray(ids, np.int32) for ids in seen], FakeBow(len(self.bank)))
+
+
+def clustered_descriptors(n_keyframes: int, seed: int = 0, dim: int = 64, n_local: int = 8):
+    """A synthetic traversal: visits of 5..30 keyframes to random places (so places recur);
+    global descriptor = place centre + per-visit view offset + noise; local features drawn
+    from the place's bank. Timestamps 1 s apart."""
+    rng = np.random.default_rng(seed)
+    n_places = max(8, n_keyframes // 100)
+    centres = rng.normal(size=(n_places, dim))
+    bank = rng.normal(size=(n_places, 40, 128)).astype(np.float32)
+    place = []
+    while len(place) < n_keyframes:
+        place += [int(rng.integers(n_places))] * int(rng.integers(5, 31))
+    place = np.array(place[:n_keyframes])
+    visit = np.concatenate([[0], np.cumsum(np.diff(place) != 0)])
+    offsets = rng.normal(size=(visit.max() + 1, dim))
+    g = centres[place] + 0.8 * offsets[visit] + 0.3 * rng.normal(size=(n_keyframes, dim))
+    g = (g / np.linalg.norm(g, axis=1, keepdims=True)).astype(np.float32)
+    picks = rng.integers(0, 40, size=(n_keyframes, n_local))
+    local = [bank[p, k] for p, k in zip(place, picks)]
+    # Centres trained on the features, like a real vocabulary: residuals have no common offset.
+    vlad = FakeVlad(KMeans(4, n_init=1, random_state=seed).fit(bank.reshape(-1, 128)).cluster_centers_)
+    words = [(p * 40 + k).astype(np.int32) for p, k in zip(place, picks)]
+    d = FakeDescriptors("vlad", g, local, [np.zeros((n_local, 2))] * n_keyframes, vlad, words,
+                        FakeBow(n_places * 40))
+    return make_keyframes(np.arange(n_keyframes, dtype=float)), d, place
+
+
+def blobs(n_per: int = 30, k: int = 3, dim: int = 32, seed: int = 0, spread: float = 0.05):
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(k, dim))
+    x = np.concatenate([c + spread * rng.normal(size=(n_per, dim)) for c in centres])
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return x.astype(np.float32), np.repeat(np.arange(k), n_per)
+
+
+def pairs(result: DetectionResult) -> set[tuple[int, int]]:
+    return {(c.i, c.j) for c in result.candidates}
+
+
+# --- step 1: K selection ---------------------------------------------------------------------
+
+def test_elbow_on_hand_made_curves():
+    ks = list(range(1, 9))
+    assert hier.elbow_k(ks, [100, 40, 10, 8, 7, 6.5, 6, 5.8]) == 3
+    assert hier.elbow_k(ks, [100, 20, 15, 12, 10, 9, 8, 7.5]) == 2
+    # A straight line has no elbow; too short a curve has none either: the first K.
+    assert hier.elbow_k(ks, [80, 70, 60, 50, 40, 30, 20, 10]) == 1
+    assert hier.elbow_k([2, 3], [10, 5]) == 2
+    assert hier.elbow_k([4, 5, 6], [3, 3, 3]) == 4
+
+
+def test_elbow_picks_three_blobs_and_recovers_them():
+    x, truth = blobs()
+    clustering = hier.cluster_keyframes(x, HierarchicalConfig(k_min=1, k_max=10))
+    assert clustering.k == 3
+    assert clustering.k_range == list(range(1, 11)) and len(clustering.inertia) == 10
+    assert all(a >= b - 1e-6 for a, b in zip(clustering.inertia, clustering.inertia[1:]))
+    # Each blob is exactly one cluster (labels are renumbered by first appearance).
+    assert np.array_equal(clustering.labels, truth)
+    sil = hier.cluster_keyframes(x, HierarchicalConfig(k_selection="silhouette", k_min=2, k_max=8))
+    assert sil.k == 3 and np.array_equal(sil.labels, truth)
+    fixed = hier.cluster_keyframes(x, HierarchicalConfig(k_selection=5))
+    assert fixed.k == 5 and fixed.k_range == [5] and len(fixed.inertia) == 1
+
+
+def test_k_selection_on_a_sample_still_labels_every_keyframe():
+    x, truth = blobs(n_per=200, seed=3)
+    clustering = hier.cluster_keyframes(x, HierarchicalConfig(k_min=1, k_max=8, selection_sample=100,
+                                                              minibatch_above=300))
+    assert clustering.k == 3 and clustering.sample_size == 100
+    assert np.array_equal(clustering.labels, truth)
+
+
+# --- step 2: sequences -----------------------------------------------------------------------
+
+def test_split_runs_known_splits():
+    ids = [0, 1, 2, 5, 6, 9]
+    assert hier.split_runs(ids, max_gap=1) == [[0, 1, 2], [5, 6], [9]]
+    assert hier.split_runs(ids, max_gap=2) == [[0, 1, 2, 5, 6, 9]]
+    assert hier.split_runs([0, 2, 3], max_gap=0) == [[0], [2, 3]]
+    assert hier.split_runs([0, 2, 3], max_gap=1) == [[0, 2, 3]]
+    assert hier.split_runs([], max_gap=1) == []
+    assert hier.cut_fixed([[0, 1, 2, 3, 4], [7, 8]], 2) == [[0, 1], [2, 3], [4], [7, 8]]
+
+
+def test_build_sequences_per_cluster_with_min_length():
+    keyframes = make_keyframes(np.arange(10) * 2.0)
+    labels = np.array([0, 0, 0, 1, 1, 0, 0, 1, 1, 0])
+    d = FakeDescriptors("vlad", np.eye(10, dtype=np.float32), [], [], None, [], None)
+    table = keyframe_table(keyframes, d, [])
+    notes: list[str] = []
+    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=0), notes)
+    assert [r.tolist() for r in seqs.rows] == [[0, 1, 2], [3, 4], [5, 6], [7, 8], [9]]
+    assert seqs.cluster.tolist() == [0, 1, 0, 1, 0]
+    assert seqs.t_start.tolist() == [0, 6, 10, 14, 18] and seqs.t_end.tolist() == [4, 8, 12, 16, 18]
+    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=2, min_length=4), notes)
+    assert [r.tolist() for r in seqs.rows] == [[0, 1, 2, 5, 6, 9], [3, 4, 7, 8]]
+    seqs = hier.build_sequences(table, np.arange(10), labels,
+                                HierarchicalConfig(max_gap=2, min_length=2, sequence_descriptor="fixed",
+                                                   fixed_length=4), notes)
+    assert [r.tolist() for r in seqs.rows] == [[0, 1, 2, 5], [3, 4, 7, 8], [6, 9]]
+    assert notes == []
+    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=0, min_length=3), notes)
+    assert [r.tolist() for r in seqs.rows] == [[0, 1, 2]]
+    assert notes == ["4 sequence(s) shorter than min_length=3 dropped"]
+
+
+# --- step 3: sequence descriptors ------------------------------------------------------------
+
+def test_seqvlad_is_the_vlad_of_the_concatenated_local_features():
+    world = FeatureWorld(1)
+    seen = [world.new(5 + k) for k in range(6)]
+    d = world.descriptors(seen)
+    seqs = hier.Sequences([np.array([0, 1, 2]), np.array([3, 4, 5])], np.array([0, 1]),
+                          np.array([0.0, 3.0]), np.array([2.0, 5.0]))
+    desc = hier.sequence_descriptors(seqs, d, d.global_descriptors, "seqvlad", [])
+    for s, rows in enumerate(seqs.rows):
+        expected = d.vlad.encode(np.concatenate([d.local_descriptors[r] for r in rows]))
+        np.testing.assert_allclose(desc[s], expected, atol=1e-6)
+    mean = hier.sequence_descriptors(seqs, d, d.global_descriptors, "mean", [])
+    m = d.global_descriptors[:3].mean(axis=0)
+    np.testing.assert_allclose(mean[0], m / np.linalg.norm(m), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(mean, axis=1), 1.0, atol=1e-6)
+
+
+def test_sequence_without_local_features_gets_a_zero_descriptor():
+    world = FeatureWorld(2)
+    d = world.descriptors([world.new(4), [], []])
+    seqs = hier.Sequences([np.array([0]), np.array([1, 2])], np.array([0, 1]), np.array([0.0, 1.0]),
+                          np.array([0.0, 2.0]))
+    notes: list[str] = []
+    desc = hier.sequence_descriptors(seqs, d, d.global_descriptors, "seqvlad", notes)
+    assert np.linalg.norm(desc[0]) == pytest.approx(1.0) and not desc[1].any()
+    assert any("empty descriptor" in n for n in notes)
+
+
+def test_fixed_mode_cuts_sequences_into_chunks_and_pca_reduces():
+    keyframes, d, _ = clustered_descriptors(300, seed=4)
+    cfg = LoopsConfig(hierarchical=HierarchicalConfig(sequence_descriptor="fixed", fixed_length=3, pca_dim=16))
+    result = detect_loops("hierarchical", keyframes, d, cfg)
+    lengths = [len(s["keyframes"]) for s in result.topology["sequences"]]
+    assert max(lengths) == 3 and min(lengths) >= 1
+    variable = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    assert max(len(s["keyframes"]) for s in variable.topology["sequences"]) > 3
+    assert len(result.topology["sequences"]) > len(variable.topology["sequences"])
+    x = np.random.default_rng(0).normal(size=(40, 64)).astype(np.float32)
+    reduced = hier.reduce_pca(x, 8, seed=0, notes=[])
+    assert reduced.shape == (40, 8)
+    np.testing.assert_allclose(np.linalg.norm(reduced, axis=1), 1.0, atol=1e-5)
+
+
+# --- steps 4 and 5: the sequence graph and its frame pairs ------------------------------------
+
+def test_sequence_graph_links_similar_distant_sequences_only():
+    rng = np.random.default_rng(0)
+    place = rng.normal(size=32)
+    other = rng.normal(size=32)
+    desc = np.stack([place, place + 0.2 * rng.normal(size=32), other, place + 0.1 * rng.normal(size=32)])
+    desc = (desc / np.linalg.norm(desc, axis=1, keepdims=True)).astype(np.float32)
+    # 0: t 0-4; 1: t 50-54 (a revisit); 2: t 100-104 (another place); 3: t 8-12, similar to 0
+    # but only 4 s after it (the same passage, cut by a cluster change): never linked to 0.
+    seqs = hier.Sequences([np.array([0])] * 4, np.array([0, 1, 2, 0]), np.array([0.0, 50, 100, 8]),
+                          np.array([4.0, 54, 104, 12]))
+    edges = hier.sequence_graph(desc, seqs, threshold=0.8, temporal_window_s=10.0)
+    assert {(a, b) for a, b, _ in edges} == {(0, 1), (1, 3)}
+    assert all(s >= 0.8 for _, _, s in edges)
+    assert hier.sequence_graph(desc, seqs, 0.8, temporal_window_s=60.0) == []
+
+
+def _two_passes(seed: int = 0):
+    """Place A seen at t 0..5 and again at t 40..45 (same local features, noisy global
+    descriptors); place B, unrelated, at t 20..25. Returns keyframes, descriptors, rows of A1, A2, B."""
+    world = FeatureWorld(seed)
+    a, b = world.new(60), world.new(60)
+    rng = np.random.default_rng(seed + 100)
+    seen = [list(rng.choice(a, 30, replace=False)) for _ in range(6)]
+    seen += [list(rng.choice(b, 30, replace=False)) for _ in range(6)]
+    seen += [list(rng.choice(a, 30, replace=False)) for _ in range(6)]
+    d = world.descriptors(seen)
+    times = np.concatenate([np.arange(6), 20 + np.arange(6), 40 + np.arange(6)]).astype(float)
+    return make_keyframes(times), d, np.arange(6), np.arange(6, 12), np.arange(12, 18)
+
+
+def test_linked_sequences_give_their_frame_pairs_above_t_g():
+    keyframes, d, a1, b, a2 = _two_passes()
+    cfg = HierarchicalConfig(k_selection=2, sequence_threshold=0.5, frame_threshold=0.3)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=cfg))
+    topo = result.topology
+    assert topo["k"] == 2
+    assert [s["keyframes"] for s in topo["sequences"]] == [a1.tolist(), b.tolist(), a2.tolist()]
+    assert [(e["a"], e["b"]) for e in topo["graph_edges"]] == [(0, 2)]
+    g = d.global_descriptors
+    expected = {(int(i), int(j)) for i in a1 for j in a2 if g[i] @ g[j] >= 0.3}
+    assert len(expected) >= 20
+    assert pairs(result) == expected
+    for c in result.candidates:
+        assert c.score == pytest.approx(float(g[c.i] @ g[c.j]), abs=1e-5)
+        assert c.why["mode"] == "hierarchical" and c.why["sequences"] == (0, 2)
+        assert c.why["clusters"] == (0, 0) and c.why["sequence_similarity"] >= 0.5
+    assert [c.score for c in result.candidates] == sorted((c.score for c in result.candidates), reverse=True)
+    json.dumps(topo)
+
+
+def test_a_pair_reached_through_several_links_is_kept_once_with_its_best_score():
+    g = np.eye(4, dtype=np.float32)
+    g[3] = g[0]
+    table = keyframe_table(make_keyframes([0.0, 1.0, 50.0, 51.0]),
+                           FakeDescriptors("vlad", g, [], [], None, [], None), [])
+    seqs = hier.Sequences([np.array([0, 1]), np.array([2, 3]), np.array([0]), np.array([3])],
+                          np.zeros(4, int), np.array([0.0, 50, 0, 51]), np.array([1.0, 51, 0, 51]))
+    edges = [(0, 1, 0.6), (2, 3, 0.9)]
+    row_i, row_j, score, edge = hier.frame_pairs(edges, seqs, table, threshold=0.5, temporal_window_s=10)
+    assert list(zip(row_i.tolist(), row_j.tolist())) == [(0, 3)]
+    assert score.tolist() == [1.0] and edge.tolist() == [0]
+    assert len(hier.frame_pairs(edges, seqs, table, 0.5, temporal_window_s=100)[0]) == 0
+
+
+# --- the payoff: a revisit from the opposite direction ----------------------------------------
+
+def _opposite_revisit(seed: int = 4):
+    """A corridor walked forwards (keyframes 0-11), a room (12-23), the corridor walked back
+    (24-35), one keyframe a second.
+
+    The corridor has 12 positions; each has 25 features visible from both directions and 3 seen
+    only facing forwards (or backwards). A keyframe sees the 3 positions ahead of it. Walking
+    forwards, each visible feature is detected with probability 0.6; walking back (the other
+    viewpoint, other scale) only 0.35 of the shared features are re-detected, a different
+    random third in every keyframe. So no single keyframe pair shares much (frame cosine stays
+    below retrieval's 0.5), but over a whole pass the detections add up to nearly the same
+    set of features: the two passes' SeqVLADs agree. Corridor and room each have a pool of
+    generic features (wall texture, floor) shared by their own keyframes. The room holds a
+    copy of an object at corridor position 4 (perceptual aliasing): its keyframes resemble the
+    corridor keyframes that see it about as much as the revisit does.
+    """
+    world = FeatureWorld(seed)
+    rng = np.random.default_rng(seed + 1)
+    corridor_pool, room_pool = world.new(30), world.new(30)
+    shared = [world.new(25) for _ in range(12)]
+    front = [world.new(3) for _ in range(12)]
+    back = [world.new(3) for _ in range(12)]
+    room = [world.new(28) for _ in range(12)]
+    copy = world.new(100)
+    front[4] = front[4] + copy
+    room[6] = room[6] + copy
+
+    def detect_some(ids, p):
+        return [i for i in ids if rng.random() < p]
+
+    seen = []
+    for p in range(12):
+        ids = sum((detect_some(shared[s], 0.6) + detect_some(front[s], 0.6) for s in range(p, min(12, p + 3))), [])
+        seen.append(ids + list(rng.choice(corridor_pool, 20, replace=False)))
+    for r in range(12):
+        ids = sum((detect_some(room[s], 0.6) for s in range(r, min(12, r + 3))), [])
+        seen.append(ids + list(rng.choice(room_pool, 20, replace=False)))
+    for p in reversed(range(12)):
+        ids = sum((detect_some(shared[s], 0.35) + detect_some(back[s], 0.6) for s in range(max(0, p - 2), p + 1)), [])
+        seen.append(ids + list(rng.choice(corridor_pool, 20, replace=False)))
+    d = world.descriptors(seen)
+    # Forward keyframe p sees positions p..p+2, backward keyframe 35 - q sees q-2..q.
+    overlapping = {(p, 35 - q) for p in range(12) for q in range(12) if 0 <= q - p <= 4}
+    return make_keyframes(np.arange(36, dtype=float)), d, overlapping
+
+
+def test_opposite_direction_revisit_found_by_hierarchical_not_by_retrieval():
+    keyframes, d, overlapping = _opposite_revisit()
+    forward, room, backward = range(0, 12), range(12, 24), range(24, 36)
+    g = d.global_descriptors
+    cfg = LoopsConfig()
+    # The construction does what it says: no frame pair of the two passes reaches retrieval's
+    # threshold, while their SeqVLADs are far above t_s and the room's is far below.
+    assert max(g[i] @ g[j] for i in forward for j in backward) < cfg.retrieval.similarity_threshold
+    seq = {name: d.vlad.encode(np.concatenate([d.local_descriptors[k] for k in rows]))
+           for name, rows in [("forward", forward), ("room", room), ("backward", backward)]}
+    assert seq["forward"] @ seq["backward"] > cfg.hierarchical.sequence_threshold + 0.15
+    assert seq["forward"] @ seq["room"] < cfg.hierarchical.sequence_threshold - 0.3
+
+    retrieval = detect_loops("retrieval", keyframes, d, cfg)
+    assert not {(i, j) for i, j in pairs(retrieval) if i in forward and j in backward}
+
+    hierarchical = detect_loops("hierarchical", keyframes, d, cfg)
+    found = pairs(hierarchical)
+    assert len(found & overlapping) >= 5
+    assert found <= overlapping  # every candidate is a real view overlap of the two passes
+
+    # It is the sequence gate, not just a lower frame threshold: retrieval run at the
+    # hierarchical frame threshold finds the revisit too, but also the aliased room keyframes,
+    # which the hierarchical mode never proposes (room and corridor sequences are not linked).
+    low = LoopsConfig(retrieval=RetrievalConfig(similarity_threshold=cfg.hierarchical.frame_threshold))
+    low_pairs = pairs(detect_loops("retrieval", keyframes, d, low))
+    assert low_pairs & overlapping
+    assert {(i, j) for i, j in low_pairs if i in forward and j in room}
+    assert not {(i, j) for i, j in found if i in room or j in room}
+
+
+# --- retrieval ---------------------------------------------------------------------------------
+
+def test_retrieval_respects_temporal_window_and_top_k():
+    keyframes, d, place = clustered_descriptors(400, seed=1)
+    g = d.global_descriptors
+    times = np.array([kf.timestamp for kf in keyframes])
+    for top_k in (1, 3):
+        cfg = LoopsConfig(retrieval=RetrievalConfig(top_k=top_k, similarity_threshold=0.3, temporal_window_s=15))
+        result = detect_loops("retrieval", keyframes, d, cfg)
+        assert result.candidates
+        per_query: dict[int, list] = {}
+        for c in result.candidates:
+            assert times[c.j] - times[c.i] > 15
+            assert c.score >= 0.3 and c.score == pytest.approx(float(g[c.i] @ g[c.j]), abs=1e-5)
+            per_query.setdefault(c.j, []).append(c)
+        assert max(len(v) for v in per_query.values()) == top_k
+        # The best earlier match outside the window is the one proposed with rank 1.
+        for j, cands in list(per_query.items())[:50]:
+            earlier = np.flatnonzero(times < times[j] - 15)
+            best = earlier[np.argmax(g[earlier] @ g[j])]
+            assert [c.i for c in cands if c.why["rank"] == 1] == [best]
+        correct = np.mean([place[c.i] == place[c.j] for c in result.candidates])
+        assert correct > 0.9
+
+
+def test_retrieval_threshold_and_block_size_do_not_change_the_answer():
+    keyframes, d, _ = clustered_descriptors(300, seed=2)
+    big = detect_loops("retrieval", keyframes, d, LoopsConfig(retrieval=RetrievalConfig(block_size=1000)))
+    small = detect_loops("retrieval", keyframes, d, LoopsConfig(retrieval=RetrievalConfig(block_size=7)))
+    assert [(c.i, c.j) for c in big.candidates] == [(c.i, c.j) for c in small.candidates]
+    np.testing.assert_allclose([c.score for c in big.candidates], [c.score for c in small.candidates], atol=1e-6)
+    none = detect_loops("retrieval", keyframes, d, LoopsConfig(retrieval=RetrievalConfig(similarity_threshold=1.0)))
+    assert none.candidates == [] and any("no keyframe pair" in n for n in none.notes)
+
+
+# --- bow ---------------------------------------------------------------------------------------
+
+def test_bow_score_is_normalised_by_the_previous_keyframe():
+    # Words: keyframe 0 and its neighbour 1 share a place; 2..5 elsewhere; 6 revisits 0 and 5
+    # is its predecessor. Timestamps 5 s apart, window 12 s: 6 may match 0..3.
+    words = [[0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 6, 7], [10, 11, 12, 13], [14, 15, 16, 17],
+             [18, 19, 20, 21], [0, 22, 23, 24], [0, 1, 2, 3, 4, 9]]
+    bow = FakeBow(30)
+    d = FakeDescriptors("bow", np.eye(7, 8, dtype=np.float32), [], [], None,
+                        [np.array(w, np.int32) for w in words], bow)
+    keyframes = make_keyframes(np.arange(7) * 5.0)
+    cfg = BowLoopConfig(alpha=0.3, temporal_window_s=12.0, top_k=1, island_gap=None)
+    result = detect_loops("bow", keyframes, d, LoopsConfig(bow=cfg))
+    v = [bow.vector(np.array(w)) for w in words]
+    s = bow.score(v[6], v[0])
+    normaliser = bow.score(v[6], v[5])
+    best = [c for c in result.candidates if c.j == 6]
+    assert len(best) == 1 and best[0].i == 0
+    assert best[0].score == pytest.approx(s / normaliser)
+    assert best[0].why["raw_score"] == pytest.approx(s) and best[0].why["normaliser"] == pytest.approx(normaliser)
+    assert best[0].score > 1.0  # 6 is more like 0 than like its own predecessor
+    for c in result.candidates:
+        assert keyframes[c.j].timestamp - keyframes[c.i].timestamp > 12.0
+    # The sparse L1 score equals the vocabulary's own score for every pair.
+    matrix = bow_mode.bow_matrix(d, np.arange(7))
+    norms = np.asarray(matrix.sum(axis=1)).reshape(-1)
+    scores = bow_mode.l1_scores(matrix.tocsc(), norms, matrix[6], 7)
+    np.testing.assert_allclose(scores, [bow.score(v[6], v[k]) for k in range(7)], atol=1e-12)
+    wide = detect_loops("bow", keyframes, d, LoopsConfig(bow=cfg.model_copy(update={"temporal_window_s": 40.0})))
+    assert wide.candidates == []
+
+
+def test_bow_islands_group_neighbouring_matches():
+    assert bow_mode.islands(np.array([1, 2, 3, 9, 10]), np.array([0.5, 0.9, 0.4, 0.8, 0.7]), gap=1) == [
+        (3, 4, pytest.approx(1.5), 3), (0, 2, pytest.approx(1.8), 1)][::-1]
+    assert len(bow_mode.islands(np.array([1, 2, 3]), np.ones(3), gap=None)) == 3
+    keyframes, d, place = clustered_descriptors(400, seed=3)
+    result = detect_loops("bow", keyframes, d, LoopsConfig())
+    assert result.candidates
+    assert max(np.bincount([c.j for c in result.candidates])) == 1  # top_k = 1 island per query
+    assert np.mean([place[c.i] == place[c.j] for c in result.candidates]) > 0.9
+
+
+# --- degenerate input --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", sorted(LOOP_MODES))
+@pytest.mark.parametrize("n", [0, 1])
+def test_zero_or_one_keyframe(mode, n):
+    keyframes, d, _ = clustered_descriptors(max(n, 1))
+    if n == 0:
+        keyframes, d = [], FakeDescriptors("vlad", np.zeros((0, 64), np.float32), [], [], d.vlad, [], d.bow)
+    result = detect_loops(mode, keyframes, d, LoopsConfig())
+    assert result.candidates == [] and result.notes
+    if mode == "hierarchical":
+        json.dumps(result.topology)
+
+
+def test_fewer_keyframes_than_k_min_gives_one_cluster():
+    keyframes, d, _ = clustered_descriptors(4)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_min=5, k_max=9)))
+    assert result.topology["k"] == 1 and result.topology["clusters"] == [[0, 1, 2, 3]]
+    assert any("fewer than k_min" in n for n in result.notes)
+
+
+def test_identical_descriptors_collapse_to_one_cluster():
+    world = FeatureWorld(5)
+    feats = world.new(20)
+    d = world.descriptors([feats] * 30)
+    d.global_descriptors[:] = d.global_descriptors[0]
+    keyframes = make_keyframes(np.arange(30) * 1.0)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    assert result.topology["k"] == 1
+    assert any("identical" in n for n in result.notes)
+    assert any("single sequence" in n for n in result.notes)
+    assert result.candidates == []
+
+
+def test_nan_descriptors_are_left_out_with_a_note():
+    keyframes, d, *_ = _two_passes()
+    clean = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+    d.global_descriptors[[3, 14]] = np.nan
+    for mode in LOOP_MODES:
+        result = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+        if mode != "none":
+            assert any("non-finite" in n and "3, 14" in n for n in result.notes)
+        assert all(3 not in (c.i, c.j) and 14 not in (c.i, c.j) for c in result.candidates)
+        assert all(np.isfinite(c.score) for c in result.candidates)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+    assert pairs(result) == {p for p in pairs(clean) if 3 not in p and 14 not in p}
+    assert pairs(result)
+
+
+def test_no_candidates_gives_a_note():
+    keyframes, d, *_ = _two_passes()
+    cfg = LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2, sequence_threshold=0.99))
+    result = detect_loops("hierarchical", keyframes, d, cfg)
+    assert result.candidates == [] and any("no sequence pair reaches" in n for n in result.notes)
+    cfg = LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2, frame_threshold=0.99))
+    result = detect_loops("hierarchical", keyframes, d, cfg)
+    assert result.candidates == [] and any("no frame pair reaches" in n for n in result.notes)
+
+
+def test_descriptors_of_other_keyframes_raise():
+    keyframes, d, _ = clustered_descriptors(20)
+    for mode in ("retrieval", "bow", "hierarchical"):
+        with pytest.raises(SlamError, match="descriptor cache"):
+            detect_loops(mode, keyframes[:10], d, LoopsConfig())
+
+
+def test_percentile_thresholds_raise_but_never_lower_the_absolute_ones():
+    keyframes, d, _ = clustered_descriptors(500, seed=6)
+    base = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    cfg = HierarchicalConfig(sequence_percentile=99.0, frame_percentile=99.0)
+    strict = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=cfg))
+    t0, t1 = base.topology["thresholds"], strict.topology["thresholds"]
+    assert t1["sequence"] > t0["sequence"] and t1["frame"] > t0["frame"]
+    assert pairs(strict) < pairs(base)
+    # The 0th percentile is the least similar pair, far below the absolute thresholds here.
+    loose = HierarchicalConfig(sequence_percentile=0.0, frame_percentile=0.0)
+    same = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=loose))
+    assert same.topology["thresholds"] == t0 and pairs(same) == pairs(base)
+
+
+# --- determinism, registry, config, picture, scale ----------------------------------------------
+
+def test_every_mode_is_deterministic():
+    keyframes, d, _ = clustered_descriptors(500, seed=7)
+    for mode in LOOP_MODES:
+        a = detect_loops(mode, keyframes, d, LoopsConfig())
+        b = detect_loops(mode, keyframes, d, LoopsConfig())
+        assert [(c.i, c.j, c.score, c.why) for c in a.candidates] == [(c.i, c.j, c.score, c.why) for c in b.candidates]
+        assert a.topology == b.topology
+        assert all(c.i < c.j for c in a.candidates)
+    other = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(seed=1)))
+    assert other.topology["k"] >= 1  # another seed runs too (its clusters may differ)
+
+
+def test_topology_is_plain_json():
+    keyframes, d, _ = clustered_descriptors(300, seed=8)
+    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig()).topology
+    assert json.loads(json.dumps(topo)) == json.loads(json.dumps(topo, default=lambda o: pytest.fail(repr(o))))
+    assert set(topo) >= {"k", "k_selection", "inertia", "k_range", "clusters", "sequences", "graph_edges", "thresholds"}
+    assert sorted(i for c in topo["clusters"] for i in c) == list(range(300))
+    assert sorted(i for s in topo["sequences"] for i in s["keyframes"]) == list(range(300))
+    assert len(topo["inertia"]) == len(topo["k_range"]) and topo["k"] in topo["k_range"]
+    assert topo["graph_edges"] and {"a", "b", "similarity"} == set(topo["graph_edges"][0])
+
+
+def test_registry_resolves_every_mode_and_rejects_unknown_ones():
+    keyframes, d, _ = clustered_descriptors(200, seed=9)
+    for name, entry in LOOP_MODES.items():
+        assert entry.name == name
+        assert entry.config_field is None or hasattr(LoopsConfig(), entry.config_field)
+        result = detect_loops(name, keyframes, d, LoopsConfig())
+        assert isinstance(result, DetectionResult) and result.mode == name and result.seconds >= 0
+    assert detect_loops("none", keyframes, d, LoopsConfig()).candidates == []
+    with pytest.raises(SlamError, match="known modes: none, retrieval, bow, hierarchical"):
+        detect_loops("hierachical", keyframes, d, LoopsConfig())
+
+
+def test_loops_config_is_closed_and_round_trips(tmp_path):
+    config = load_config(None, ["loops.mode=retrieval", "loops.hierarchical.k_selection=4",
+                                "loops.retrieval.top_k=3"])
+    assert config.loops.mode == "retrieval" and config.loops.hierarchical.k_selection == 4
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_config(config))
+    assert load_config(path) == config
+    assert yaml.safe_load(dump_config(SlamConfig()))["loops"]["mode"] == "hierarchical"
+    for bad, fragment in [("loops.mode=foo", "unknown loop mode"), ("loops.bow.alfa=1", "unknown key"),
+                          ("loops.hierarchical.k_min=50", "k_max"), ("loops.hierarchical.k_selection=knee", "k_selection")]:
+        with pytest.raises(ConfigError, match=fragment):
+            load_config(None, [bad])
+
+
+def test_plot_topology_writes_a_png(tmp_path):
+    keyframes, d, place = clustered_descriptors(300, seed=10)
+    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig()).topology
+    rng = np.random.default_rng(0)
+    positions = np.column_stack([np.cos(place), rng.normal(0, 0.01, 300), np.sin(place)]) * 3
+    out = hier.plot_topology(positions, topo, tmp_path / "topology.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["topology.png"]
+    with pytest.raises(ValueError):
+        hier.plot_topology(positions[:10], topo, tmp_path / "bad.png")
+
+
+def test_scaling_smoke_2000_keyframes():
+    keyframes, d, place = clustered_descriptors(2000, seed=11)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    assert result.candidates and result.topology["k"] >= 2
+    assert len(result.topology["sequences"]) < 2000 / 3
+    assert np.mean([place[c.i] == place[c.j] for c in result.candidates]) > 0.9

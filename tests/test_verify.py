@@ -1,0 +1,74 @@
+"""Loop verification on rendered keyframes with known relative poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam.config import VerifyConfig
+from slam.frontend.tracking import rotation_angle_deg
+from slam.frontend.verify import Verifier, match_descriptors
+from slam.synth import Renderer, build_scene, camera_intrinsics
+from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
+
+
+@pytest.fixture(scope="module")
+def keyframes():
+    """Keyframe 0 and its revisit 1 (~20 s later, 0.5 m and 16 degrees away); 2 looks the other
+    way from keyframe 0's position; 3 is 10 frames after 0."""
+    scene = build_scene("room", 0)
+    poses = scene.trajectory().poses
+    intrinsics = camera_intrinsics(320, 240)
+    renderer = Renderer(scene, intrinsics)
+    a = 100
+    distance = np.linalg.norm(poses[:, :3, 3] - poses[a, :3, 3], axis=1)
+    b = next(k for k in range(a + 300, len(poses)) if distance[k] < 0.5)
+    away = poses[a].copy()
+    away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # turned 180 degrees about y
+    result = []
+    for kid, pose in enumerate([poses[a], poses[b], away, poses[a + 10]]):
+        rgb, _, depth = renderer.render(pose, np.random.default_rng(kid))
+        result.append(Keyframe(kid, kid, float(kid), pose, rgb, depth, intrinsics))
+    return result
+
+
+@pytest.fixture(scope="module")
+def verifier(keyframes):
+    return Verifier(keyframes, VerifyConfig())
+
+
+@pytest.mark.parametrize("j", [1, 3])
+def test_recovers_known_relative_pose(keyframes, verifier, j):
+    edge = verifier.verify(LoopCandidate(0, j, 0.9))
+    assert isinstance(edge, LoopEdge), edge
+    truth = np.linalg.inv(keyframes[0].pose) @ keyframes[j].pose
+    error = np.linalg.inv(truth) @ edge.T_ij
+    assert np.linalg.norm(error[:3, 3]) < 0.02
+    assert rotation_angle_deg(error[:3, :3]) < 1.0
+    assert edge.information.shape == (6, 6)
+    assert np.allclose(edge.information, edge.information.T)
+    assert edge.stats["inliers"] >= VerifyConfig().min_inliers
+
+
+def test_rejects_non_overlapping_pair_and_counts_it(verifier):
+    before = sum(verifier.rejections.values())
+    result = verifier.verify(LoopCandidate(0, 2, 0.9))
+    assert isinstance(result, Rejection)
+    assert result.reason.startswith("matches")
+    assert sum(verifier.rejections.values()) == before + 1
+
+
+def test_features_are_cached_per_keyframe(keyframes, verifier):
+    first = verifier.features(keyframes[0])
+    assert verifier.features(keyframes[0]) is first
+    assert len(first.keypoints) > 200  # ASIFT on a textured room
+
+
+def test_mutual_ratio_matching():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(50, 128)).astype(np.float32)
+    b = np.concatenate([a[:30] + rng.normal(0, 0.01, (30, 128)).astype(np.float32),
+                        rng.normal(size=(20, 128)).astype(np.float32)])
+    pairs = match_descriptors(a, b, 0.8)
+    assert set(map(tuple, pairs)) == {(k, k) for k in range(30)}
+    assert len(match_descriptors(a[:1], b, 0.8)) == 0
