@@ -167,6 +167,36 @@ def _summary(result: Any) -> str:
     return "\n".join(lines)
 
 
+@cli.command("loops")
+@click.argument("dataset_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output folder (default: runs/<dataset>-<time>-loops)")
+@click.option("--modes", default="hierarchical,retrieval,bow", show_default=True, help="comma-separated loop modes")
+@click.option("--poses", type=click.Choice(["tracked", "gt"]), default="tracked", show_default=True,
+              help="keyframes from tracking, or from the ground-truth poses (judges detection alone)")
+@_dataset_options
+@click.option("--no-progress", is_flag=True, help="no progress bars")
+@_handle_errors
+def loops_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, poses: str, config_file: Path | None,
+              overrides: tuple[str, ...], no_progress: bool, **dataset: Any) -> None:
+    """Compare loop detectors on the same keyframes against ground-truth loops."""
+    from slam.io import open_dataset
+    from slam.loop_study import study_loops
+    from slam.pipeline import check_out_dir, default_out_dir
+
+    config = _resolve_config(config_file, overrides, **dataset)
+    ds = open_dataset(dataset_dir, config.dataset)
+    out_dir = out_dir or default_out_dir(ds.root).with_name(default_out_dir(ds.root).name + "-loops")
+    check_out_dir(out_dir, ds.root)
+    names = [m.strip() for m in modes.split(",") if m.strip()]
+    study = study_loops(ds, config, names, out_dir, poses=poses, progress=not no_progress)
+    gt = study.ground_truth
+    click.echo(f"{study.keyframes} keyframes, {gt['gt_pairs']} ground-truth loop pairs "
+               f"(by view angle: {gt['gt_pairs_by_view_angle']})")
+    click.echo(study.table)
+    click.echo(f"results in {study.out_dir} (loop_eval.json, loops.md, pr_curves.png, view_angles.png)")
+
+
 @cli.command("evaluate")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--gt", "gt_path", type=click.Path(dir_okay=False, path_type=Path), default=None,

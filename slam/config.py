@@ -225,12 +225,15 @@ class HierarchicalConfig(_Closed):
         None, ge=1, description="PCA (seeded) of the sequence descriptors to this many dims; none = off"
     )
     sequence_threshold: float = Field(
-        0.5, ge=-1, le=1, description="t_s: sequences are linked at this descriptor cosine or more"
+        0.1, ge=-1, le=1,
+        description="t_s: sequences are linked at this descriptor cosine or more. Calibrated for VLAD (64 words, intra + power normalised) on the synthetic office (seed 0, ground-truth poses): true loops have a VLAD cosine of ~0.06 (median) against ~0.03 for the 90th percentile of non-loops, so absolute cosines are small; "
+                    "t_s 0.1 / t_g 0.03 gave the best AP there (0.2 / 0.03 is stricter). Other "
+                    "descriptors (cnn-gem: ~0.9 for everything) need their own, or the percentile options",
     )
     frame_threshold: float = Field(
-        0.3, ge=-1, le=1,
+        0.03, ge=-1, le=1,
         description="t_g: inside linked sequences, frame pairs at this global-descriptor cosine "
-                    "or more become candidates",
+                    "or more become candidates (see sequence_threshold)",
     )
     sequence_percentile: Optional[float] = Field(
         None, ge=0, le=100,
@@ -271,11 +274,12 @@ class RetrievalConfig(_Closed):
     window, top-k by global-descriptor cosine (``slam.frontend.loops.retrieval``)."""
 
     top_k: int = Field(
-        1, ge=1,
-        description="candidates per query keyframe (1: the classic place-recognition top-1)",
+        5, ge=1,
+        description="candidates per query keyframe (1 is the classic place-recognition top-1; 5 "
+                    "gave this baseline its best AP on the synthetic office, so the comparison is fair)",
     )
     similarity_threshold: float = Field(
-        0.5, ge=-1, le=1, description="a top-k match needs at least this cosine"
+        0.05, ge=-1, le=1, description="a top-k match needs at least this cosine. Calibrated for VLAD (64 words, intra + power normalised) on the synthetic office (seed 0, ground-truth poses): true loops have a VLAD cosine of ~0.06 (median) against ~0.03 for the 90th percentile of non-loops, so absolute cosines are small"
     )
     temporal_window_s: float = Field(10.0, ge=0, description="earlier keyframes closer than this are skipped (s)")
     block_size: int = Field(1024, ge=1, description="query keyframes per block of the similarity product")

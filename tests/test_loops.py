@@ -374,7 +374,12 @@ def test_opposite_direction_revisit_found_by_hierarchical_not_by_retrieval():
     keyframes, d, overlapping = _opposite_revisit()
     forward, room, backward = range(0, 12), range(12, 24), range(24, 36)
     g = d.global_descriptors
-    cfg = LoopsConfig()
+    # The constructed descriptors live on the scale these thresholds were set for (the shipped
+    # defaults are calibrated on rendered VLADs, whose cosines are far smaller).
+    cfg = LoopsConfig(
+        retrieval=RetrievalConfig(top_k=1, similarity_threshold=0.5),
+        hierarchical=HierarchicalConfig(sequence_threshold=0.5, frame_threshold=0.3),
+    )
     # The construction does what it says: no frame pair of the two passes reaches retrieval's
     # threshold, while their SeqVLADs are far above t_s and the room's is far below.
     assert max(g[i] @ g[j] for i in forward for j in backward) < cfg.retrieval.similarity_threshold
@@ -394,7 +399,7 @@ def test_opposite_direction_revisit_found_by_hierarchical_not_by_retrieval():
     # It is the sequence gate, not just a lower frame threshold: retrieval run at the
     # hierarchical frame threshold finds the revisit too, but also the aliased room keyframes,
     # which the hierarchical mode never proposes (room and corridor sequences are not linked).
-    low = LoopsConfig(retrieval=RetrievalConfig(similarity_threshold=cfg.hierarchical.frame_threshold))
+    low = LoopsConfig(retrieval=RetrievalConfig(top_k=1, similarity_threshold=cfg.hierarchical.frame_threshold))
     low_pairs = pairs(detect_loops("retrieval", keyframes, d, low))
     assert low_pairs & overlapping
     assert {(i, j) for i, j in low_pairs if i in forward and j in room}
