@@ -132,8 +132,8 @@ def process_cmd(dataset_dir: Path, out_dir: Path | None, config_file: Path | Non
     from slam.io import open_dataset
     from slam.pipeline import check_out_dir, default_out_dir, run
 
-    if loop_mode not in (None, "none"):
-        raise SlamError(f"loop mode {loop_mode!r} is not available yet; use --loops none")
+    if loop_mode is not None:
+        overrides = (*overrides, f"loops.mode={loop_mode}")
     config = _resolve_config(config_file, overrides, **dataset)
     if max_frames is not None:
         if max_frames < 1:

@@ -309,7 +309,11 @@ class BowLoopConfig(_Closed):
 class LoopsConfig(_Closed):
     """Which loop-closure detector runs, and the config of each (``slam.frontend.loops``)."""
 
-    mode: str = Field("hierarchical", description="a name of slam.frontend.loops.LOOP_MODES")
+    mode: str = Field(
+        "none",
+        description="a name of slam.frontend.loops.LOOP_MODES; `slam-app process` runs only 'none' until "
+                    "verified loop edges are wired into the pipeline (`slam-app loops` compares the detectors)",
+    )
     hierarchical: HierarchicalConfig = HierarchicalConfig()
     retrieval: RetrievalConfig = RetrievalConfig()
     bow: BowLoopConfig = BowLoopConfig()

@@ -74,6 +74,12 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
 
     Returns the RunResult; raises SlamError for known problems (e.g. too few frames).
     """
+    # Verified loop edges are not wired into the run yet: refuse up front rather than pretend.
+    if config.loops.mode != "none":
+        raise SlamError(
+            f"loops.mode={config.loops.mode!r}: loop closure inside `process` is not available yet; "
+            f"use loops.mode=none, and `slam-app loops` to compare the detectors"
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -131,7 +137,6 @@ def _track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: di
 
 
 def _detect_loops(tracking: TrackingOutput, config: SlamConfig, timings: dict) -> list[LoopEdge]:
-    # Loop closure modes arrive with the loop-closure issues; "none" adds no edge.
     timings["loops"] = 0.0
     return []
 

@@ -56,3 +56,11 @@ def test_info_options_select_frames(data_dir):
     assert result.exit_code == 0, result.output
     info = json.loads(result.output[result.output.index("{"):])
     assert info["frames"] == 50
+
+
+def test_process_refuses_loop_modes_it_cannot_run_yet(data_dir, tmp_path):
+    result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r"), "--loops", "hierarchical")
+    assert result.exit_code == 1
+    assert "not available yet" in result.output
+    result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r2"), "--loops", "bogus")
+    assert result.exit_code == 1 and "unknown loop mode" in result.output

@@ -125,8 +125,9 @@ class LoopGroundTruth:
     in it were pruned: no GT, too close in time, too far, or an exact upper bound below
     ``min_overlap``; overlap: (id_i, id_j) -> the combined overlap (``config.overlap_mode`` of
     the two directions) where both were computed; view_angle: (K, K) degrees between viewing
-    directions, by keyframe index, NaN without GT; eligible: (K, K) bool by keyframe index, both have GT and lie more than
-    ``exclusion_s`` apart; stats: counts of each pruning stage and seconds taken.
+    directions, by keyframe index, NaN without GT; eligible: (K, K) bool by keyframe index,
+    both have GT and lie more than ``exclusion_s`` apart; stats: counts of each pruning stage
+    and seconds taken.
     """
 
     ids: np.ndarray
