@@ -225,23 +225,27 @@ class HierarchicalConfig(_Closed):
         None, ge=1, description="PCA (seeded) of the sequence descriptors to this many dims; none = off"
     )
     sequence_threshold: float = Field(
-        0.1, ge=-1, le=1,
-        description="t_s: sequences are linked at this descriptor cosine or more. Calibrated for VLAD (64 words, intra + power normalised) on the synthetic office (seed 0, ground-truth poses): true loops have a VLAD cosine of ~0.06 (median) against ~0.03 for the 90th percentile of non-loops, so absolute cosines are small; "
+        -1.0, ge=-1, le=1,
+        description="t_s: sequences are linked at this descriptor cosine or more (the default -1 leaves it "
+                    "to sequence_percentile). Calibrated for VLAD (64 words, intra + power normalised) on the synthetic office (seed 0, ground-truth poses): true loops have a VLAD cosine of ~0.06 (median) against ~0.03 for the 90th percentile of non-loops, so absolute cosines are small; "
                     "t_s 0.1 / t_g 0.03 gave the best AP there (0.2 / 0.03 is stricter). Other "
                     "descriptors (cnn-gem: ~0.9 for everything) need their own, or the percentile options",
     )
     frame_threshold: float = Field(
-        0.03, ge=-1, le=1,
+        -1.0, ge=-1, le=1,
         description="t_g: inside linked sequences, frame pairs at this global-descriptor cosine "
                     "or more become candidates (see sequence_threshold)",
     )
     sequence_percentile: Optional[float] = Field(
-        None, ge=0, le=100,
+        80.0, ge=0, le=100,
         description="if set, t_s = max(sequence_threshold, this percentile of the cosines of "
-                    "temporally separated sequence pairs)",
+                    "temporally separated sequence pairs). Relative thresholds carry across "
+                    "descriptors and data: 80/80 gave the best AP of the settings tried on "
+                    "tum_fr1_rpy (0.075 vs 0.015 for absolute 0.1/0.03), tum_fr3_cabinet (0.022 vs "
+                    "0) and the synthetic office (0.415 vs 0.398)",
     )
     frame_percentile: Optional[float] = Field(
-        None, ge=0, le=100,
+        80.0, ge=0, le=100,
         description="if set, t_g = max(frame_threshold, this percentile of the cosines of a "
                     "seeded sample of temporally separated keyframe pairs)",
     )

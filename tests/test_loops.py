@@ -35,6 +35,16 @@ def make_keyframes(timestamps) -> list[Keyframe]:
                      intrinsics=_INTRINSICS) for k, t in enumerate(timestamps)]
 
 
+# The constructed descriptors of these tests live on an absolute cosine scale; the shipped
+# defaults use percentile thresholds (calibrated on real and rendered VLADs), so the unit tests
+# of each step pin the absolute thresholds they were written for.
+ABSOLUTE = dict(sequence_threshold=0.5, frame_threshold=0.3, sequence_percentile=None, frame_percentile=None)
+
+
+def H(**overrides) -> HierarchicalConfig:
+    return HierarchicalConfig(**{**ABSOLUTE, **overrides})
+
+
 class FakeVlad:
     """VLAD over fixed centres (C, 128): residual sums per centre, signed sqrt, L2; zero if empty."""
 
@@ -159,21 +169,21 @@ def test_elbow_on_hand_made_curves():
 
 def test_elbow_picks_three_blobs_and_recovers_them():
     x, truth = blobs()
-    clustering = hier.cluster_keyframes(x, HierarchicalConfig(k_min=1, k_max=10))
+    clustering = hier.cluster_keyframes(x, H(k_min=1, k_max=10))
     assert clustering.k == 3
     assert clustering.k_range == list(range(1, 11)) and len(clustering.inertia) == 10
     assert all(a >= b - 1e-6 for a, b in zip(clustering.inertia, clustering.inertia[1:]))
     # Each blob is exactly one cluster (labels are renumbered by first appearance).
     assert np.array_equal(clustering.labels, truth)
-    sil = hier.cluster_keyframes(x, HierarchicalConfig(k_selection="silhouette", k_min=2, k_max=8))
+    sil = hier.cluster_keyframes(x, H(k_selection="silhouette", k_min=2, k_max=8))
     assert sil.k == 3 and np.array_equal(sil.labels, truth)
-    fixed = hier.cluster_keyframes(x, HierarchicalConfig(k_selection=5))
+    fixed = hier.cluster_keyframes(x, H(k_selection=5))
     assert fixed.k == 5 and fixed.k_range == [5] and len(fixed.inertia) == 1
 
 
 def test_k_selection_on_a_sample_still_labels_every_keyframe():
     x, truth = blobs(n_per=200, seed=3)
-    clustering = hier.cluster_keyframes(x, HierarchicalConfig(k_min=1, k_max=8, selection_sample=100,
+    clustering = hier.cluster_keyframes(x, H(k_min=1, k_max=8, selection_sample=100,
                                                               minibatch_above=300))
     assert clustering.k == 3 and clustering.sample_size == 100
     assert np.array_equal(clustering.labels, truth)
@@ -197,18 +207,18 @@ def test_build_sequences_per_cluster_with_min_length():
     d = FakeDescriptors("vlad", np.eye(10, dtype=np.float32), [], [], None, [], None)
     table = keyframe_table(keyframes, d, [])
     notes: list[str] = []
-    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=0), notes)
+    seqs = hier.build_sequences(table, np.arange(10), labels, H(max_gap=0), notes)
     assert [r.tolist() for r in seqs.rows] == [[0, 1, 2], [3, 4], [5, 6], [7, 8], [9]]
     assert seqs.cluster.tolist() == [0, 1, 0, 1, 0]
     assert seqs.t_start.tolist() == [0, 6, 10, 14, 18] and seqs.t_end.tolist() == [4, 8, 12, 16, 18]
-    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=2, min_length=4), notes)
+    seqs = hier.build_sequences(table, np.arange(10), labels, H(max_gap=2, min_length=4), notes)
     assert [r.tolist() for r in seqs.rows] == [[0, 1, 2, 5, 6, 9], [3, 4, 7, 8]]
     seqs = hier.build_sequences(table, np.arange(10), labels,
-                                HierarchicalConfig(max_gap=2, min_length=2, sequence_descriptor="fixed",
+                                H(max_gap=2, min_length=2, sequence_descriptor="fixed",
                                                    fixed_length=4), notes)
     assert [r.tolist() for r in seqs.rows] == [[0, 1, 2, 5], [3, 4, 7, 8], [6, 9]]
     assert notes == []
-    seqs = hier.build_sequences(table, np.arange(10), labels, HierarchicalConfig(max_gap=0, min_length=3), notes)
+    seqs = hier.build_sequences(table, np.arange(10), labels, H(max_gap=0, min_length=3), notes)
     assert [r.tolist() for r in seqs.rows] == [[0, 1, 2]]
     assert notes == ["4 sequence(s) shorter than min_length=3 dropped"]
 
@@ -244,11 +254,11 @@ def test_sequence_without_local_features_gets_a_zero_descriptor():
 
 def test_fixed_mode_cuts_sequences_into_chunks_and_pca_reduces():
     keyframes, d, _ = clustered_descriptors(300, seed=4)
-    cfg = LoopsConfig(hierarchical=HierarchicalConfig(sequence_descriptor="fixed", fixed_length=3, pca_dim=16))
+    cfg = LoopsConfig(hierarchical=H(sequence_descriptor="fixed", fixed_length=3, pca_dim=16))
     result = detect_loops("hierarchical", keyframes, d, cfg)
     lengths = [len(s["keyframes"]) for s in result.topology["sequences"]]
     assert max(lengths) == 3 and min(lengths) >= 1
-    variable = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    variable = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
     assert max(len(s["keyframes"]) for s in variable.topology["sequences"]) > 3
     assert len(result.topology["sequences"]) > len(variable.topology["sequences"])
     x = np.random.default_rng(0).normal(size=(40, 64)).astype(np.float32)
@@ -291,7 +301,7 @@ def _two_passes(seed: int = 0):
 
 def test_linked_sequences_give_their_frame_pairs_above_t_g():
     keyframes, d, a1, b, a2 = _two_passes()
-    cfg = HierarchicalConfig(k_selection=2, sequence_threshold=0.5, frame_threshold=0.3)
+    cfg = H(k_selection=2, sequence_threshold=0.5, frame_threshold=0.3)
     result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=cfg))
     topo = result.topology
     assert topo["k"] == 2
@@ -378,7 +388,7 @@ def test_opposite_direction_revisit_found_by_hierarchical_not_by_retrieval():
     # defaults are calibrated on rendered VLADs, whose cosines are far smaller).
     cfg = LoopsConfig(
         retrieval=RetrievalConfig(top_k=1, similarity_threshold=0.5),
-        hierarchical=HierarchicalConfig(sequence_threshold=0.5, frame_threshold=0.3),
+        hierarchical=H(sequence_threshold=0.5, frame_threshold=0.3),
     )
     # The construction does what it says: no frame pair of the two passes reaches retrieval's
     # threshold, while their SeqVLADs are far above t_s and the room's is far below.
@@ -478,7 +488,7 @@ def test_bow_islands_group_neighbouring_matches():
         (3, 4, pytest.approx(1.5), 3), (0, 2, pytest.approx(1.8), 1)][::-1]
     assert len(bow_mode.islands(np.array([1, 2, 3]), np.ones(3), gap=None)) == 3
     keyframes, d, place = clustered_descriptors(400, seed=3)
-    result = detect_loops("bow", keyframes, d, LoopsConfig())
+    result = detect_loops("bow", keyframes, d, LoopsConfig(hierarchical=H()))
     assert result.candidates
     assert max(np.bincount([c.j for c in result.candidates])) == 1  # top_k = 1 island per query
     assert np.mean([place[c.i] == place[c.j] for c in result.candidates]) > 0.9
@@ -492,7 +502,7 @@ def test_zero_or_one_keyframe(mode, n):
     keyframes, d, _ = clustered_descriptors(max(n, 1))
     if n == 0:
         keyframes, d = [], FakeDescriptors("vlad", np.zeros((0, 64), np.float32), [], [], d.vlad, [], d.bow)
-    result = detect_loops(mode, keyframes, d, LoopsConfig())
+    result = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=H()))
     assert result.candidates == [] and result.notes
     if mode == "hierarchical":
         json.dumps(result.topology)
@@ -500,7 +510,7 @@ def test_zero_or_one_keyframe(mode, n):
 
 def test_fewer_keyframes_than_k_min_gives_one_cluster():
     keyframes, d, _ = clustered_descriptors(4)
-    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_min=5, k_max=9)))
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_min=5, k_max=9)))
     assert result.topology["k"] == 1 and result.topology["clusters"] == [[0, 1, 2, 3]]
     assert any("fewer than k_min" in n for n in result.notes)
 
@@ -511,7 +521,7 @@ def test_identical_descriptors_collapse_to_one_cluster():
     d = world.descriptors([feats] * 30)
     d.global_descriptors[:] = d.global_descriptors[0]
     keyframes = make_keyframes(np.arange(30) * 1.0)
-    result = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
     assert result.topology["k"] == 1
     assert any("identical" in n for n in result.notes)
     assert any("single sequence" in n for n in result.notes)
@@ -520,25 +530,25 @@ def test_identical_descriptors_collapse_to_one_cluster():
 
 def test_nan_descriptors_are_left_out_with_a_note():
     keyframes, d, *_ = _two_passes()
-    clean = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+    clean = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=2)))
     d.global_descriptors[[3, 14]] = np.nan
     for mode in LOOP_MODES:
-        result = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+        result = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=H(k_selection=2)))
         if mode != "none":
             assert any("non-finite" in n and "3, 14" in n for n in result.notes)
         assert all(3 not in (c.i, c.j) and 14 not in (c.i, c.j) for c in result.candidates)
         assert all(np.isfinite(c.score) for c in result.candidates)
-    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2)))
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=2)))
     assert pairs(result) == {p for p in pairs(clean) if 3 not in p and 14 not in p}
     assert pairs(result)
 
 
 def test_no_candidates_gives_a_note():
     keyframes, d, *_ = _two_passes()
-    cfg = LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2, sequence_threshold=0.99))
+    cfg = LoopsConfig(hierarchical=H(k_selection=2, sequence_threshold=0.99))
     result = detect_loops("hierarchical", keyframes, d, cfg)
     assert result.candidates == [] and any("no sequence pair reaches" in n for n in result.notes)
-    cfg = LoopsConfig(hierarchical=HierarchicalConfig(k_selection=2, frame_threshold=0.99))
+    cfg = LoopsConfig(hierarchical=H(k_selection=2, frame_threshold=0.99))
     result = detect_loops("hierarchical", keyframes, d, cfg)
     assert result.candidates == [] and any("no frame pair reaches" in n for n in result.notes)
 
@@ -547,19 +557,19 @@ def test_descriptors_of_other_keyframes_raise():
     keyframes, d, _ = clustered_descriptors(20)
     for mode in ("retrieval", "bow", "hierarchical"):
         with pytest.raises(SlamError, match="descriptor cache"):
-            detect_loops(mode, keyframes[:10], d, LoopsConfig())
+            detect_loops(mode, keyframes[:10], d, LoopsConfig(hierarchical=H()))
 
 
 def test_percentile_thresholds_raise_but_never_lower_the_absolute_ones():
     keyframes, d, _ = clustered_descriptors(500, seed=6)
-    base = detect_loops("hierarchical", keyframes, d, LoopsConfig())
-    cfg = HierarchicalConfig(sequence_percentile=99.0, frame_percentile=99.0)
+    base = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
+    cfg = H(sequence_percentile=99.0, frame_percentile=99.0)
     strict = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=cfg))
     t0, t1 = base.topology["thresholds"], strict.topology["thresholds"]
     assert t1["sequence"] > t0["sequence"] and t1["frame"] > t0["frame"]
     assert pairs(strict) < pairs(base)
     # The 0th percentile is the least similar pair, far below the absolute thresholds here.
-    loose = HierarchicalConfig(sequence_percentile=0.0, frame_percentile=0.0)
+    loose = H(sequence_percentile=0.0, frame_percentile=0.0)
     same = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=loose))
     assert same.topology["thresholds"] == t0 and pairs(same) == pairs(base)
 
@@ -569,18 +579,18 @@ def test_percentile_thresholds_raise_but_never_lower_the_absolute_ones():
 def test_every_mode_is_deterministic():
     keyframes, d, _ = clustered_descriptors(500, seed=7)
     for mode in LOOP_MODES:
-        a = detect_loops(mode, keyframes, d, LoopsConfig())
-        b = detect_loops(mode, keyframes, d, LoopsConfig())
+        a = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=H()))
+        b = detect_loops(mode, keyframes, d, LoopsConfig(hierarchical=H()))
         assert [(c.i, c.j, c.score, c.why) for c in a.candidates] == [(c.i, c.j, c.score, c.why) for c in b.candidates]
         assert a.topology == b.topology
         assert all(c.i < c.j for c in a.candidates)
-    other = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=HierarchicalConfig(seed=1)))
+    other = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(seed=1)))
     assert other.topology["k"] >= 1  # another seed runs too (its clusters may differ)
 
 
 def test_topology_is_plain_json():
     keyframes, d, _ = clustered_descriptors(300, seed=8)
-    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig()).topology
+    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H())).topology
     assert json.loads(json.dumps(topo)) == json.loads(json.dumps(topo, default=lambda o: pytest.fail(repr(o))))
     assert set(topo) >= {"k", "k_selection", "inertia", "k_range", "clusters", "sequences", "graph_edges", "thresholds"}
     assert sorted(i for c in topo["clusters"] for i in c) == list(range(300))
@@ -593,12 +603,12 @@ def test_registry_resolves_every_mode_and_rejects_unknown_ones():
     keyframes, d, _ = clustered_descriptors(200, seed=9)
     for name, entry in LOOP_MODES.items():
         assert entry.name == name
-        assert entry.config_field is None or hasattr(LoopsConfig(), entry.config_field)
-        result = detect_loops(name, keyframes, d, LoopsConfig())
+        assert entry.config_field is None or hasattr(LoopsConfig(hierarchical=H()), entry.config_field)
+        result = detect_loops(name, keyframes, d, LoopsConfig(hierarchical=H()))
         assert isinstance(result, DetectionResult) and result.mode == name and result.seconds >= 0
-    assert detect_loops("none", keyframes, d, LoopsConfig()).candidates == []
+    assert detect_loops("none", keyframes, d, LoopsConfig(hierarchical=H())).candidates == []
     with pytest.raises(SlamError, match="known modes: none, retrieval, bow, hierarchical"):
-        detect_loops("hierachical", keyframes, d, LoopsConfig())
+        detect_loops("hierachical", keyframes, d, LoopsConfig(hierarchical=H()))
 
 
 def test_loops_config_is_closed_and_round_trips(tmp_path):
@@ -618,7 +628,7 @@ def test_loops_config_is_closed_and_round_trips(tmp_path):
 
 def test_plot_topology_writes_a_png(tmp_path):
     keyframes, d, place = clustered_descriptors(300, seed=10)
-    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig()).topology
+    topo = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H())).topology
     rng = np.random.default_rng(0)
     positions = np.column_stack([np.cos(place), rng.normal(0, 0.01, 300), np.sin(place)]) * 3
     out = hier.plot_topology(positions, topo, tmp_path / "topology.png")
@@ -630,7 +640,7 @@ def test_plot_topology_writes_a_png(tmp_path):
 
 def test_scaling_smoke_2000_keyframes():
     keyframes, d, place = clustered_descriptors(2000, seed=11)
-    result = detect_loops("hierarchical", keyframes, d, LoopsConfig())
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
     assert result.candidates and result.topology["k"] >= 2
     assert len(result.topology["sequences"]) < 2000 / 3
     assert np.mean([place[c.i] == place[c.j] for c in result.candidates]) > 0.9
