@@ -37,7 +37,7 @@ from slam.eval.loops import (
 )
 from slam.frontend.descriptors import describe_keyframes
 from slam.frontend.loops import LOOP_MODES, DetectionResult, detect_loops
-from slam.frontend.tracking import rotation_angle_deg, track_dataset
+from slam.frontend.tracking import is_new_keyframe, track_dataset
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
 from slam.types import Keyframe
@@ -73,12 +73,8 @@ def keyframes_from_poses(dataset: RGBDDataset, poses: np.ndarray, config: Tracki
         pose = poses[index]
         if not np.isfinite(pose).all():
             continue
-        if last_pose is not None:
-            motion = np.linalg.inv(last_pose) @ pose
-            if (np.linalg.norm(motion[:3, 3]) < config.keyframe_translation
-                    and rotation_angle_deg(motion[:3, :3]) < config.keyframe_rotation
-                    and index - last_index < config.keyframe_max_gap):
-                continue
+        if last_pose is not None and not is_new_keyframe(last_pose, pose, index - last_index, config):
+            continue
         frame = dataset[index]
         rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
         depth = cv2.resize(frame.depth, (k.width, k.height), interpolation=cv2.INTER_NEAREST)

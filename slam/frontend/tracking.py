@@ -65,6 +65,18 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos)))
 
 
+def is_new_keyframe(last_keyframe_pose: np.ndarray, pose: np.ndarray, frames_since: int,
+                    config: TrackingConfig) -> bool:
+    """The keyframe policy: enough translation or rotation since the last keyframe (poses
+    T_world_cam), or ``keyframe_max_gap`` frames since it."""
+    motion = np.linalg.inv(last_keyframe_pose) @ pose
+    return bool(
+        np.linalg.norm(motion[:3, 3]) >= config.keyframe_translation
+        or rotation_angle_deg(motion[:3, :3]) >= config.keyframe_rotation
+        or frames_since >= config.keyframe_max_gap
+    )
+
+
 def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (camera frame, metres) of pixels ``uv`` (N, 2) with valid depth.
 
@@ -316,13 +328,10 @@ class Tracker:
         cfg = self.config
         if step.status in ("lost", "no_depth"):  # no place to anchor the map
             return None
-        if self._last_keyframe_pose is not None:
-            motion = np.linalg.inv(self._last_keyframe_pose) @ step.pose
-            moved = np.linalg.norm(motion[:3, 3]) >= cfg.keyframe_translation
-            turned = rotation_angle_deg(motion[:3, :3]) >= cfg.keyframe_rotation
-            waited = frame.index - self._last_keyframe_index >= cfg.keyframe_max_gap
-            if not (moved or turned or waited):
-                return None
+        if self._last_keyframe_pose is not None and not is_new_keyframe(
+            self._last_keyframe_pose, step.pose, frame.index - self._last_keyframe_index, cfg
+        ):
+            return None
         k = self.keyframe_intrinsics
         if (frame.rgb.shape[1], frame.rgb.shape[0]) != (k.width, k.height):
             rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
