@@ -122,7 +122,7 @@ def info_cmd(dataset_dir: Path, config_file: Path | None, overrides: tuple[str, 
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="run folder (default: runs/<dataset>-<time>)")
 @_dataset_options
-@click.option("--loops", "loop_mode", default=None, help="loop-closure mode (none)")
+@click.option("--loops", "loop_mode", default=None, help="loop-closure mode: none, retrieval, bow, hierarchical (default: the config's loops.mode)")
 @click.option("--max-frames", type=int, default=None, help="process at most this many frames")
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @_handle_errors

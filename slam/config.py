@@ -315,8 +315,8 @@ class LoopsConfig(_Closed):
 
     mode: str = Field(
         "none",
-        description="a name of slam.frontend.loops.LOOP_MODES; `slam-app process` runs only 'none' until "
-                    "verified loop edges are wired into the pipeline (`slam-app loops` compares the detectors)",
+        description="a name of slam.frontend.loops.LOOP_MODES: the detector `slam-app process` runs "
+                    "(candidates are verified before they become pose-graph edges)",
     )
     hierarchical: HierarchicalConfig = HierarchicalConfig()
     retrieval: RetrievalConfig = RetrievalConfig()
@@ -383,6 +383,10 @@ class VerifyConfig(_Closed):
     gates an edge must pass (:mod:`slam.frontend.verify`)."""
 
     seed: int = Field(0, description="seeds the PnP RANSAC")
+    max_candidates: int = Field(
+        40, ge=0, description="verify at most this many candidates, best scores first (ASIFT costs ~1 s "
+                              "per new keyframe); the rest are listed in loops.csv as not verified"
+    )
     feature: Literal["asift", "rootsift", "sift"] = Field("asift", description="local features matched")
     feature_scale: float = Field(1.0, gt=0, le=1, description="detect on the keyframe image scaled by this")
     max_features: int = Field(4000, ge=0, description="strongest features kept per keyframe (0: all)")

@@ -74,12 +74,6 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
 
     Returns the RunResult; raises SlamError for known problems (e.g. too few frames).
     """
-    # Verified loop edges are not wired into the run yet: refuse up front rather than pretend.
-    if config.loops.mode != "none":
-        raise SlamError(
-            f"loops.mode={config.loops.mode!r}: loop closure inside `process` is not available yet; "
-            f"use loops.mode=none, and `slam-app loops` to compare the detectors"
-        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -100,8 +94,10 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         tracking = _track(dataset, config, progress, timings)
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
 
-        loops = _detect_loops(tracking, config, timings)
+        loops, loop_report = _detect_loops(tracking, config, out_dir, progress, timings)
         graph_result = _optimise(tracking, loops, config, timings)
+        loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
+        files.update(_write_loops(out_dir, loop_report, graph_result))
         frame_poses = propagate_to_frames(
             tracking.frame_poses, tracking.frame_keyframe, _keyframe_poses(tracking), graph_result.poses
         )
@@ -115,6 +111,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
             np.array([kf.timestamp for kf in tracking.keyframes]), graph_result.poses
         )
         metrics = _metrics(dataset, tracking, graph_result, trajectory, timings)
+        metrics["loops"] = {k: v for k, v in loop_report.items() if k not in ("rows", "topology")}
         files["metrics"] = atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2))
         return RunResult(out_dir, trajectory, keyframe_trajectory, metrics, files)
     finally:
@@ -136,9 +133,65 @@ def _track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: di
     return tracking
 
 
-def _detect_loops(tracking: TrackingOutput, config: SlamConfig, timings: dict) -> list[LoopEdge]:
-    timings["loops"] = 0.0
-    return []
+def _detect_loops(tracking: TrackingOutput, config: SlamConfig, out_dir: Path, progress: bool,
+                  timings: dict) -> tuple[list[LoopEdge], dict]:
+    """Candidates of the configured mode, the best ``verify.max_candidates`` verified; returns
+    the verified edges and a report of every candidate's fate (for loops.csv / metrics)."""
+    from tqdm import tqdm
+
+    report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
+    start = time.perf_counter()
+    keyframes = tracking.keyframes
+    if config.loops.mode == "none" or len(keyframes) < 3:
+        timings["loops"] = time.perf_counter() - start
+        return [], report
+    from slam.frontend.descriptors import describe_keyframes
+    from slam.frontend.loops import detect_loops
+    from slam.frontend.verify import Verifier
+
+    descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=out_dir / "cache", progress=progress)
+    detection = detect_loops(config.loops.mode, keyframes, descriptors, config.loops)
+    report["candidates"] = len(detection.candidates)
+    report["topology"] = detection.topology
+    verifier = Verifier(keyframes, config.verify)
+    chosen = detection.candidates[: config.verify.max_candidates]
+    edges: list[LoopEdge] = []
+    for candidate in tqdm(chosen, desc="verification", unit="candidate", disable=not progress):
+        result = verifier.verify(candidate)
+        if isinstance(result, LoopEdge):
+            edges.append(result)
+            report["rows"].append((candidate, "verified", ""))
+        else:
+            report["rows"].append((candidate, "rejected", result.reason))
+    for candidate in detection.candidates[len(chosen):]:
+        report["rows"].append((candidate, "not verified", f"beyond verify.max_candidates={config.verify.max_candidates}"))
+    report["verified"] = len(edges)
+    report["rejections"] = dict(verifier.rejections)
+    timings["loops"] = time.perf_counter() - start
+    log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s) in %.1f s",
+             config.loops.mode, len(detection.candidates), len(edges), len(chosen), verifier.rejections,
+             timings["loops"])
+    return edges, report
+
+
+def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult) -> dict[str, Path]:
+    """loops.csv: every candidate with its fate; topology.json for the hierarchical mode."""
+    import csv
+    import io
+
+    kept, pruned = set(graph.kept_loops), set(graph.pruned_loops)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["i", "j", "score", "fate", "reason"])
+    for candidate, fate, reason in report["rows"]:
+        pair = (candidate.i, candidate.j)
+        if fate == "verified":
+            fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
+        writer.writerow([candidate.i, candidate.j, f"{candidate.score:.6f}", fate, reason])
+    files = {"loops": atomic_write_text(out_dir / "loops.csv", buffer.getvalue())}
+    if report.get("topology") is not None:
+        files["topology"] = atomic_write_text(out_dir / "topology.json", json.dumps(report["topology"]))
+    return files
 
 
 def _optimise(tracking: TrackingOutput, loops: list[LoopEdge], config: SlamConfig, timings: dict) -> PoseGraphResult:
@@ -203,7 +256,6 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
                     "rate_hz": dataset.rate_hz},
         "tracking": {"keyframes": len(tracking.keyframes), "segments": tracking.segments,
                      "statuses": tracking.counts, "lost_frames": tracking.lost_frames},
-        "loops": {"mode": "none", "accepted": len(graph.kept_loops), "pruned": len(graph.pruned_loops)},
         "time_s": {**{k: round(v, 3) for k, v in timings.items()}, "total": round(total, 3)},
         "frames_per_second": {
             "tracking": n / max(timings.get("tracking", 0), 1e-9),

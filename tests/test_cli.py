@@ -58,9 +58,7 @@ def test_info_options_select_frames(data_dir):
     assert info["frames"] == 50
 
 
-def test_process_refuses_loop_modes_it_cannot_run_yet(data_dir, tmp_path):
-    result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r"), "--loops", "hierarchical")
-    assert result.exit_code == 1
-    assert "not available yet" in result.output
-    result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r2"), "--loops", "bogus")
+def test_process_refuses_an_unknown_loop_mode_before_tracking(data_dir, tmp_path):
+    result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r"), "--loops", "bogus")
     assert result.exit_code == 1 and "unknown loop mode" in result.output
+    assert not (tmp_path / "r").exists()

@@ -165,3 +165,26 @@ def test_interrupt_during_fusion_keeps_finished_outputs(room, tmp_path, monkeypa
     # Fusion had not: no mesh and no half-written file.
     assert not (out / "mesh.ply").exists()
     assert not list(out.glob(".*tmp*"))
+
+
+def test_verified_loops_enter_the_pose_graph(room, tmp_path):
+    # A 1.5 s clip has no real loop; a 0.3 s temporal window lets retrieval propose nearby
+    # keyframes, which is enough to exercise describe -> detect -> verify -> optimise.
+    result = _run(room, tmp_path / "run", "loops.mode=retrieval", "loops.retrieval.temporal_window_s=0.3",
+                  "verify.max_candidates=4")
+    loops = result.metrics["loops"]
+    assert loops["mode"] == "retrieval" and loops["candidates"] >= 1
+    assert loops["verified"] + sum(loops["rejections"].values()) == min(4, loops["candidates"])
+    rows = (tmp_path / "run" / "loops.csv").read_text().splitlines()
+    assert rows[0] == "i,j,score,fate,reason" and len(rows) == 1 + loops["candidates"]
+    assert loops["verified"] >= 1
+    # Every loop edge kept in the graph agrees with the ground truth.
+    ds = open_dataset(room)
+    graph = o3d.io.read_pose_graph(str(tmp_path / "run" / "pose_graph.json"))
+    keyframe_frames = [int(round((t - ds.timestamps[0]) * 30)) for t in read_tum(tmp_path / "run" / "keyframes.tum").timestamps]
+    uncertain = [e for e in graph.edges if e.uncertain]
+    assert len(uncertain) == loops["accepted"] >= 1
+    for edge in uncertain:
+        gi, gj = (ds.frame_poses[keyframe_frames[n]] for n in (edge.target_node_id, edge.source_node_id))
+        error = np.linalg.inv(np.linalg.inv(gi) @ gj) @ np.asarray(edge.transformation)
+        assert np.linalg.norm(error[:3, 3]) < 0.05
