@@ -256,6 +256,14 @@ class HierarchicalConfig(_Closed):
         None, ge=1,
         description="keep only the best n frame pairs of each linked sequence pair; none = all (the paper)",
     )
+    max_links_per_sequence: Optional[int] = Field(
+        10, ge=1,
+        description="keep a sequence-graph edge only if it is among the n most similar of one of "
+                    "its sequences; bounds the graph to O(sequences) edges when a percentile "
+                    "threshold would link a fixed fraction of all pairs (at 20k synthetic keyframes: "
+                    "164823 links, 8.1M candidates, 71 s, 6 GB without it); none = every edge (the paper). "
+                    "On the real and rendered runs here no sequence had 10 links, so it changed nothing there",
+    )
 
     @field_validator("k_selection")
     @classmethod

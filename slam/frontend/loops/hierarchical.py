@@ -349,11 +349,16 @@ def time_gap(start_a, end_a, start_b, end_b):
 
 
 def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
-                   temporal_window_s: float) -> list[tuple[int, int, float]]:
+                   temporal_window_s: float, max_links: int | None = None) -> list[tuple[int, int, float]]:
     """Step 4: edges (a, b, cosine) with a < b, for every sequence pair whose descriptor
     cosine is >= threshold and whose time spans are more than ``temporal_window_s`` apart
     (temporally adjacent or overlapping sequences are one passage, not a loop). Within and
     across clusters alike. Computed in blocks of rows, so memory is bounded.
+
+    max_links: if set, an edge survives only if it is among the ``max_links`` most similar
+    edges of at least one of its two sequences (a mutual-or kNN graph), so the number of edges
+    grows linearly with the number of sequences even when a relative threshold admits a fixed
+    fraction of all pairs.
     """
     s = len(desc)
     edges = []
@@ -367,7 +372,18 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
         ok = (b > a) & (sims >= threshold) & (gap > temporal_window_s)
         for ra, cb in zip(*np.nonzero(ok)):
             edges.append((int(start + ra), int(cb), float(sims[ra, cb])))
-    return edges
+    if max_links is None or not edges:
+        return edges
+    ranked = sorted(range(len(edges)), key=lambda e: -edges[e][2])
+    count = np.zeros(s, dtype=np.int64)
+    keep = np.zeros(len(edges), dtype=bool)
+    for e in ranked:  # best first: an edge is kept while either end still has room
+        a, b, _ = edges[e]
+        if count[a] < max_links or count[b] < max_links:
+            keep[e] = True
+            count[a] += 1
+            count[b] += 1
+    return [edge for edge, k in zip(edges, keep) if k]
 
 
 # --- step 5: frame pairs -------------------------------------------------------------------
@@ -472,7 +488,7 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
         desc = reduce_pca(desc, config.pca_dim, config.seed, notes)
     t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc,
                      sequences.t_start, sequences.t_end, config, "sequence", notes)
-    edges = sequence_graph(desc, sequences, t_s, config.temporal_window_s)
+    edges = sequence_graph(desc, sequences, t_s, config.temporal_window_s, config.max_links_per_sequence)
     t_g = _threshold(config.frame_threshold, config.frame_percentile, table.global_descriptors[rows],
                      table.timestamps[rows], table.timestamps[rows], config, "frame", notes)
     row_i, row_j, score, edge = frame_pairs(edges, sequences, table, t_g, config.temporal_window_s,
