@@ -285,6 +285,27 @@ def test_sequence_graph_links_similar_distant_sequences_only():
     assert hier.sequence_graph(desc, seqs, 0.8, temporal_window_s=60.0) == []
 
 
+def test_sequence_graph_link_cap_keeps_each_sequences_best_links():
+    rng = np.random.default_rng(1)
+    place = rng.normal(size=32)
+    desc = np.stack([place + 0.05 * k * rng.normal(size=32) for k in range(6)])
+    desc = (desc / np.linalg.norm(desc, axis=1, keepdims=True)).astype(np.float32)
+    n = len(desc)
+    seqs = hier.Sequences([np.array([0])] * n, np.zeros(n, dtype=int), np.arange(n) * 100.0,
+                          np.arange(n) * 100.0 + 5)
+    full = hier.sequence_graph(desc, seqs, threshold=-1.0, temporal_window_s=10.0)
+    assert len(full) == n * (n - 1) // 2  # every pair is linked without a cap
+    capped = hier.sequence_graph(desc, seqs, threshold=-1.0, temporal_window_s=10.0, max_links=1)
+    assert len(capped) < len(full)
+    sims = desc @ desc.T
+    np.fill_diagonal(sims, -np.inf)
+    kept = {(a, b) for a, b, _ in capped}
+    # Every sequence keeps (at least) its single most similar link.
+    for a in range(n):
+        b = int(np.argmax(sims[a]))
+        assert (min(a, b), max(a, b)) in kept
+
+
 def _two_passes(seed: int = 0):
     """Place A seen at t 0..5 and again at t 40..45 (same local features, noisy global
     descriptors); place B, unrelated, at t 20..25. Returns keyframes, descriptors, rows of A1, A2, B."""
