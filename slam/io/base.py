@@ -481,3 +481,17 @@ def read_list_file(path: Path, columns: int, what: str) -> list[list[str]]:
             raise DatasetError(f"{path}:{number}: first column is not a timestamp: {line[:80]!r}") from None
         rows.append(parts[:columns])
     return rows
+
+
+def read_optional_tum_ground_truth(path: Path) -> Optional[Trajectory]:
+    """The TUM-format ground truth at ``path``, None if there is no such file; a malformed
+    file is a DatasetError naming the line."""
+    from slam.errors import TrajectoryFormatError
+    from slam.io.trajectory import read_tum
+
+    if not Path(path).is_file():
+        return None
+    try:
+        return read_tum(path)
+    except TrajectoryFormatError as exc:
+        raise DatasetError(f"ground truth: {exc}") from None

@@ -13,10 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from slam.config import DatasetConfig
-from slam.errors import DatasetError, TrajectoryFormatError
-from slam.io.base import DatasetReport, RGBDDataset, read_intrinsics_json
+from slam.errors import DatasetError
+from slam.io.base import DatasetReport, RGBDDataset, read_intrinsics_json, read_optional_tum_ground_truth
 from slam.io.pairing import COLOR_DIRS, dataset_options, find_folder_pair, pair_records
-from slam.io.trajectory import read_tum
 
 LAYOUT_TREE = """\
 <dataset>/
@@ -64,12 +63,8 @@ def open_generic(root: Path, config: DatasetConfig) -> RGBDDataset:
     )
     records = pair_records(pair, options["fps"], report)
 
-    ground_truth, gt_path = None, root / "groundtruth.txt"
-    if gt_path.is_file():
-        try:
-            ground_truth = read_tum(gt_path)
-        except TrajectoryFormatError as exc:
-            raise DatasetError(f"ground truth: {exc}") from None
+    gt_path = root / "groundtruth.txt"
+    ground_truth = read_optional_tum_ground_truth(gt_path)
     return RGBDDataset(
         name=root.resolve().name,
         layout="generic",

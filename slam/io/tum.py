@@ -13,17 +13,17 @@ from pathlib import Path
 import numpy as np
 
 from slam.config import DatasetConfig
-from slam.errors import DatasetError, TrajectoryFormatError
+from slam.errors import DatasetError
 from slam.io.base import (
-    DatasetReport,
-    FrameRecord,
-    RGBDDataset,
     associate,
     check_timestamps,
+    DatasetReport,
+    FrameRecord,
     read_intrinsics_json,
     read_list_file,
+    read_optional_tum_ground_truth,
+    RGBDDataset,
 )
-from slam.io.trajectory import read_tum
 from slam.types import Intrinsics
 
 LAYOUT_TREE = """\
@@ -121,12 +121,8 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
         for q, r in zip(q_idx, r_idx)
     ]
 
-    ground_truth, gt_path = None, root / "groundtruth.txt"
-    if gt_path.is_file():
-        try:
-            ground_truth = read_tum(gt_path)
-        except TrajectoryFormatError as exc:
-            raise DatasetError(f"ground truth: {exc}") from None
+    gt_path = root / "groundtruth.txt"
+    ground_truth = read_optional_tum_ground_truth(gt_path)
     intrinsics, source, distortion = tum_intrinsics(root, report)
     return RGBDDataset(
         name=root.resolve().name,
