@@ -329,6 +329,13 @@ class LoopsConfig(_Closed):
     hierarchical: HierarchicalConfig = HierarchicalConfig()
     retrieval: RetrievalConfig = RetrievalConfig()
     bow: BowLoopConfig = BowLoopConfig()
+    inject_false_fraction: float = Field(
+        0.0, ge=0, le=1,
+        description="robustness experiment: add this fraction (of the verified candidates) of random "
+                    "keyframe pairs, seeded, marked 'injected' in loops.csv; verification must reject "
+                    "them or the pose graph prune them. 0 in normal use",
+    )
+    inject_seed: int = Field(0, description="seed of the injected pairs")
 
     @field_validator("mode")
     @classmethod

@@ -155,6 +155,9 @@ def _detect_loops(tracking: TrackingOutput, config: SlamConfig, out_dir: Path, p
     report["topology"] = detection.topology
     verifier = Verifier(keyframes, config.verify)
     chosen = detection.candidates[: config.verify.max_candidates]
+    injected = _false_candidates(keyframes, chosen, config)
+    chosen = chosen + injected
+    report["injected"] = len(injected)
     edges: list[LoopEdge] = []
     for candidate in tqdm(chosen, desc="verification", unit="candidate", disable=not progress):
         result = verifier.verify(candidate)
@@ -174,6 +177,26 @@ def _detect_loops(tracking: TrackingOutput, config: SlamConfig, out_dir: Path, p
     return edges, report
 
 
+def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:
+    """Random keyframe pairs outside the temporal window, for the false-loop experiment."""
+    from slam.types import LoopCandidate
+
+    count = int(round(config.loops.inject_false_fraction * max(len(chosen), 1))) if config.loops.inject_false_fraction else 0
+    rng = np.random.default_rng(config.loops.inject_seed)
+    taken = {(c.i, c.j) for c in chosen}
+    window = config.loop_eval.exclusion_s
+    pairs: list = []
+    for _ in range(50 * count):
+        if len(pairs) >= count:
+            break
+        i, j = sorted(int(v) for v in rng.choice(len(keyframes), 2, replace=False))
+        if (i, j) in taken or abs(keyframes[j].timestamp - keyframes[i].timestamp) <= window:
+            continue
+        taken.add((i, j))
+        pairs.append(LoopCandidate(i, j, 0.0, {"mode": "injected"}))
+    return pairs
+
+
 def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult) -> dict[str, Path]:
     """loops.csv: every candidate with its fate; topology.json for the hierarchical mode."""
     import csv
@@ -187,6 +210,8 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult) -> dict[st
         pair = (candidate.i, candidate.j)
         if fate == "verified":
             fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
+        if candidate.why.get("mode") == "injected":
+            reason = f"injected false candidate; {reason}".rstrip("; ")
         writer.writerow([candidate.i, candidate.j, f"{candidate.score:.6f}", fate, reason])
     files = {"loops": atomic_write_text(out_dir / "loops.csv", buffer.getvalue())}
     if report.get("topology") is not None:

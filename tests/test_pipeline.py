@@ -188,3 +188,34 @@ def test_verified_loops_enter_the_pose_graph(room, tmp_path):
         gi, gj = (ds.frame_poses[keyframe_frames[n]] for n in (edge.target_node_id, edge.source_node_id))
         error = np.linalg.inv(np.linalg.inv(gi) @ gj) @ np.asarray(edge.transformation)
         assert np.linalg.norm(error[:3, 3]) < 0.05
+
+
+@pytest.fixture(scope="module")
+def room_15s(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth15") / "room"
+    render_dataset(out, scene="room", seed=0, width=320, height=240, n_frames=450, progress=False)
+    return out
+
+
+def test_injected_false_loops_are_rejected_or_pruned(room_15s, tmp_path):
+    """Issue 5's false-loop experiment on the room (repeated cabinets and posters): random
+    keyframe pairs > 10 s apart are added to the detector's candidates; none may survive as a
+    wrong edge, and the ATE stays within 10 % of the run's own tracking-only ATE."""
+    result = _run(room_15s, tmp_path / "run", "dataset.stride=3", "loops.mode=retrieval",
+                  "loops.inject_false_fraction=1.0", "verify.max_candidates=8")
+    loops = result.metrics["loops"]
+    assert loops["injected"] >= 3
+    rows = [r.split(",") for r in (tmp_path / "run" / "loops.csv").read_text().splitlines()[1:]]
+    assert sum("injected" in r[4] for r in rows) == loops["injected"]
+    ds = open_dataset(room_15s, load_config(None, ["dataset.stride=3"]).dataset)
+    stamps = read_tum(tmp_path / "run" / "keyframes.tum").timestamps
+    index = {n: int(np.argmin(np.abs(ds.timestamps - t))) for n, t in enumerate(stamps)}
+    graph = o3d.io.read_pose_graph(str(tmp_path / "run" / "pose_graph.json"))
+    from slam.frontend.tracking import rotation_angle_deg
+
+    for edge in (e for e in graph.edges if e.uncertain):
+        gi, gj = ds.frame_poses[index[edge.target_node_id]], ds.frame_poses[index[edge.source_node_id]]
+        error = np.linalg.inv(np.linalg.inv(gi) @ gj) @ np.asarray(edge.transformation)
+        assert np.linalg.norm(error[:3, 3]) < 0.10 and rotation_angle_deg(error[:3, :3]) < 5.0
+    ate, tracking_only = result.metrics["ate"]["rmse"], result.metrics["ate_tracking_only"]["rmse"]
+    assert ate <= 1.10 * tracking_only + 0.002, (ate, tracking_only)
