@@ -20,6 +20,7 @@ The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or 
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass, field
 from typing import Optional, Union
 
@@ -103,7 +104,8 @@ class Verifier:
         try:
             icp = self._coloured_icp(source, target, T_ij_pnp)
         except RuntimeError as exc:
-            return Rejection(kf_i.id, kf_j.id, f"icp: {str(exc).splitlines()[0][:120]}", stats)
+            message = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()[0]
+            return Rejection(kf_i.id, kf_j.id, f"icp: {message.split(': ')[-1][:120]}", stats)
         T_ij = np.asarray(icp.transformation)
         correction = np.linalg.inv(T_ij_pnp) @ T_ij
         stats.update(fitness=float(icp.fitness), rmse=float(icp.inlier_rmse),
