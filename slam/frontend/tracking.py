@@ -222,9 +222,8 @@ class Tracker:
             log.debug("frame %d: dense tracking failed: %s", frame.index, exc)
 
         pose, status = None, "lost"
-        log.debug("frame %d: fitness %.2f inliers %d guess %s plausible %s agrees %s", frame.index, fitness, inliers,
-                  guess is not None, dense_pose is not None and self._plausible(dense_pose, dt),
-                  dense_pose is not None and self._agrees(dense_pose, base))
+        log.debug("frame %d: fitness %.2f, %d feature inliers, guess %s", frame.index, fitness, inliers,
+                  guess is not None)
         if dense_pose is not None and fitness >= cfg.min_fitness and self._plausible(dense_pose, dt):
             agrees = guess is None or self._agrees(dense_pose, base)
             if agrees:
