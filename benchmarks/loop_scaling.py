@@ -54,22 +54,11 @@ def synthetic(n: int, dim: int, n_local: int, seed: int = 0):
     """(keyframes, descriptors, place per keyframe) of the traversal in the module docstring."""
     from sklearn.cluster import KMeans
 
+    from slam.synth.descriptors import clustered_traversal
     from slam.types import Intrinsics, Keyframe
 
-    rng = np.random.default_rng(seed)
-    n_places = max(8, n // 100)
-    centres = rng.normal(size=(n_places, dim))
-    bank = rng.normal(size=(n_places, 40, 128)).astype(np.float32)
-    place: list[int] = []
-    while len(place) < n:
-        place += [int(rng.integers(n_places))] * int(rng.integers(5, 31))
-    place_arr = np.array(place[:n])
-    visit = np.concatenate([[0], np.cumsum(np.diff(place_arr) != 0)])
-    offsets = rng.normal(size=(visit.max() + 1, dim))
-    g = centres[place_arr] + 0.8 * offsets[visit] + 0.3 * rng.normal(size=(n, dim))
-    g = (g / np.linalg.norm(g, axis=1, keepdims=True)).astype(np.float32)
-    picks = rng.integers(0, 40, size=(n, n_local))
-    local = [bank[p, k] for p, k in zip(place_arr, picks)]
+    t = clustered_traversal(n, dim, n_local, seed)
+    place_arr, g, local, bank = t.place, t.global_descriptors, t.local, t.bank
     vlad = _Vlad(KMeans(16, n_init=1, random_state=seed).fit(bank.reshape(-1, 128)[:20000]).cluster_centers_)
     intr = Intrinsics(4, 4, 1.0, 1.0, 2.0, 2.0)
     rgb, depth = np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32)
@@ -77,7 +66,7 @@ def synthetic(n: int, dim: int, n_local: int, seed: int = 0):
                           intrinsics=intr) for k in range(n)]
     descriptors = _Descriptors(method="vlad", global_descriptors=g, local_descriptors=local,
                                keypoints=[np.zeros((n_local, 2))] * n, vlad=vlad,
-                               words=[(p * 40 + k).astype(np.int32) for p, k in zip(place_arr, picks)], bow=None)
+                               words=t.words, bow=None)
     return keyframes, descriptors, place_arr
 
 

@@ -221,7 +221,7 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult) -> dict[st
 
 def _optimise(tracking: TrackingOutput, loops: list[LoopEdge], config: SlamConfig, timings: dict) -> PoseGraphResult:
     start = time.perf_counter()
-    edges = [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
+    edges = _odometry_edges(tracking)
     graph = build_pose_graph(_keyframe_poses(tracking), edges, loops, config.pose_graph)
     result = optimise_pose_graph(graph, config.pose_graph)
     timings["optimisation"] = time.perf_counter() - start
@@ -248,6 +248,10 @@ def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutpu
 
 
 # -- outputs ------------------------------------------------------------------------------------
+def _odometry_edges(tracking: TrackingOutput) -> list[OdometryEdge]:
+    return [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
+
+
 def _keyframe_poses(tracking: TrackingOutput) -> np.ndarray:
     return np.array([kf.pose for kf in tracking.keyframes]).reshape(-1, 4, 4)
 
@@ -263,7 +267,7 @@ def _write_trajectories(out_dir: Path, tracking: TrackingOutput, frame_poses: np
 def _write_pose_graph(out_dir: Path, tracking: TrackingOutput, loops: list[LoopEdge],
                       result: PoseGraphResult) -> dict[str, Path]:
     """The optimised graph (pruned loops removed) in Open3D's JSON and in g2o."""
-    edges = [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
+    edges = _odometry_edges(tracking)
     kept = set(result.kept_loops)
     write_pose_graph_json(result.graph, out_dir / "pose_graph.json")
     write_g2o(result.poses, edges, [e for e in loops if (e.i, e.j) in kept], out_dir / "pose_graph.g2o")

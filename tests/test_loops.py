@@ -23,6 +23,7 @@ from slam.frontend.loops import LOOP_MODES, DetectionResult, detect_loops
 from slam.frontend.loops import bow as bow_mode
 from slam.frontend.loops import hierarchical as hier
 from slam.frontend.loops.common import keyframe_table
+from slam.synth.descriptors import clustered_traversal
 from slam.types import Intrinsics, Keyframe
 
 _INTRINSICS = Intrinsics(4, 4, 1.0, 1.0, 2.0, 2.0)
@@ -121,25 +122,12 @@ def clustered_descriptors(n_keyframes: int, seed: int = 0, dim: int = 64, n_loca
     """A synthetic traversal: visits of 5..30 keyframes to random places (so places recur);
     global descriptor = place centre + per-visit view offset + noise; local features drawn
     from the place's bank. Timestamps 1 s apart."""
-    rng = np.random.default_rng(seed)
-    n_places = max(8, n_keyframes // 100)
-    centres = rng.normal(size=(n_places, dim))
-    bank = rng.normal(size=(n_places, 40, 128)).astype(np.float32)
-    place = []
-    while len(place) < n_keyframes:
-        place += [int(rng.integers(n_places))] * int(rng.integers(5, 31))
-    place = np.array(place[:n_keyframes])
-    visit = np.concatenate([[0], np.cumsum(np.diff(place) != 0)])
-    offsets = rng.normal(size=(visit.max() + 1, dim))
-    g = centres[place] + 0.8 * offsets[visit] + 0.3 * rng.normal(size=(n_keyframes, dim))
-    g = (g / np.linalg.norm(g, axis=1, keepdims=True)).astype(np.float32)
-    picks = rng.integers(0, 40, size=(n_keyframes, n_local))
-    local = [bank[p, k] for p, k in zip(place, picks)]
+    t = clustered_traversal(n_keyframes, dim, n_local, seed)
+    place, g, local, bank = t.place, t.global_descriptors, t.local, t.bank
     # Centres trained on the features, like a real vocabulary: residuals have no common offset.
     vlad = FakeVlad(KMeans(4, n_init=1, random_state=seed).fit(bank.reshape(-1, 128)).cluster_centers_)
-    words = [(p * 40 + k).astype(np.int32) for p, k in zip(place, picks)]
-    d = FakeDescriptors("vlad", g, local, [np.zeros((n_local, 2))] * n_keyframes, vlad, words,
-                        FakeBow(n_places * 40))
+    d = FakeDescriptors("vlad", g, local, [np.zeros((n_local, 2))] * n_keyframes, vlad, t.words,
+                        FakeBow(t.bank.shape[0] * 40))
     return make_keyframes(np.arange(n_keyframes, dtype=float)), d, place
 
 
