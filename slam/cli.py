@@ -134,18 +134,24 @@ def process_cmd(dataset_dir: Path, out_dir: Path | None, config_file: Path | Non
 
     if loop_mode is not None:
         overrides = (*overrides, f"loops.mode={loop_mode}")
-    config = _resolve_config(config_file, overrides, **dataset)
-    if max_frames is not None:
-        if max_frames < 1:
-            raise SlamError("--max-frames must be at least 1")
-        last = config.dataset.first + max_frames * config.dataset.stride - 1
-        if config.dataset.last is None or config.dataset.last > last:
-            config = config.model_copy(update={"dataset": config.dataset.model_copy(update={"last": last})})
+    config = _limit_frames(_resolve_config(config_file, overrides, **dataset), max_frames)
     ds = open_dataset(dataset_dir, config.dataset)
     out_dir = out_dir or default_out_dir(ds.root)
     check_out_dir(out_dir, ds.root)
     result = run(ds, config, out_dir, progress=not no_progress)
     click.echo(_summary(result))
+
+
+def _limit_frames(config: SlamConfig, max_frames: int | None) -> SlamConfig:
+    """The config with dataset.last moved so that at most ``max_frames`` frames are read."""
+    if max_frames is None:
+        return config
+    if max_frames < 1:
+        raise SlamError("--max-frames must be at least 1")
+    last = config.dataset.first + max_frames * config.dataset.stride - 1
+    if config.dataset.last is None or config.dataset.last > last:
+        config = config.model_copy(update={"dataset": config.dataset.model_copy(update={"last": last})})
+    return config
 
 
 def _summary(result: Any) -> str:
@@ -195,6 +201,36 @@ def loops_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, poses: str, c
                f"(by view angle: {gt['gt_pairs_by_view_angle']})")
     click.echo(study.table)
     click.echo(f"results in {study.out_dir} (loop_eval.json, loops.md, pr_curves.png, view_angles.png)")
+
+
+@cli.command("compare")
+@click.argument("dataset_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output folder (default: runs/<dataset>-<time>-compare)")
+@click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True,
+              help="comma-separated loop-closure modes")
+@_dataset_options
+@click.option("--max-frames", type=int, default=None, help="process at most this many frames")
+@click.option("--no-mesh", is_flag=True, help="skip the TSDF mesh of each mode (faster)")
+@click.option("--no-progress", is_flag=True, help="no progress bars")
+@_handle_errors
+def compare_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, config_file: Path | None,
+                overrides: tuple[str, ...], max_frames: int | None, no_mesh: bool, no_progress: bool,
+                **dataset: Any) -> None:
+    """Run the SLAM with every loop-closure mode on the same tracking; table, plots, report.html."""
+    from slam.compare import compare_modes, parse_modes
+    from slam.io import open_dataset
+    from slam.pipeline import check_out_dir, default_out_dir
+
+    names = parse_modes(modes)
+    config = _limit_frames(_resolve_config(config_file, overrides, **dataset), max_frames)
+    ds = open_dataset(dataset_dir, config.dataset)
+    out_dir = out_dir or default_out_dir(ds.root).with_name(default_out_dir(ds.root).name + "-compare")
+    check_out_dir(out_dir, ds.root)
+    comparison = compare_modes(ds, config, names, out_dir, progress=not no_progress, mesh=not no_mesh)
+    click.echo(comparison.table, nl=False)
+    click.echo(f"results in {comparison.out_dir} (comparison.md, comparison.json, one folder per mode)")
+    click.echo(f"report:    {comparison.files['report']}")
 
 
 @cli.command("evaluate")

@@ -168,6 +168,10 @@ class LoopEvalConfig(_Closed):
         ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, 180.0)),
         description="view-angle bins (degrees, [lo, hi), the last one closed) for recall by view angle",
     )
+    edge_max_error_m: float = Field(
+        0.10, gt=0, description="a verified loop edge is false when its relative pose is off the ground truth by more (m)"
+    )
+    edge_max_error_deg: float = Field(5.0, gt=0, description="... or by more than this (deg)")
 
     @field_validator("angle_bins")
     @classmethod

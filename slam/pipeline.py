@@ -44,13 +44,23 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class RunResult:
-    """What a run produced: where, the trajectory of every frame, metrics and stage times."""
+    """What a run produced: where, the trajectory of every frame, metrics and stage times.
+
+    loop_edges: the verified loop edges; kept_loops: the (i, j) of those the optimiser kept;
+    edge_errors[(i, j)]: (metres, degrees) of each verified edge against ground truth, when known;
+    false_loops: the (i, j) of verified edges beyond the loop_eval.edge_max_error_* limits.
+    """
 
     out_dir: Path
     trajectory: Trajectory
     keyframe_trajectory: Trajectory
     metrics: dict
     files: dict[str, Path] = field(default_factory=dict)
+    loop_edges: list[LoopEdge] = field(default_factory=list)
+    kept_loops: list[tuple[int, int]] = field(default_factory=list)
+    candidates: list = field(default_factory=list)
+    edge_errors: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)
+    false_loops: set[tuple[int, int]] = field(default_factory=set)
 
 
 def seed_everything(seed: int) -> None:
@@ -69,6 +79,15 @@ def seed_everything(seed: int) -> None:
         pass
 
 
+def prepare(config: SlamConfig) -> None:
+    """Seeds and, for a deterministic run, one Open3D thread (its parallel sums reorder)."""
+    seed_everything(config.seed)
+    if config.deterministic:
+        import open3d as o3d
+
+        o3d.utility.set_max_threads(1)
+
+
 def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool = True) -> RunResult:
     """Run the whole SLAM on ``dataset`` and write the run folder ``out_dir``.
 
@@ -76,51 +95,66 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    files: dict[str, Path] = {}
     timings: dict[str, float] = {}
-    handler = _attach_run_log(out_dir / "run.log")
+    handler = attach_run_log(out_dir / "run.log")
     try:
-        seed_everything(config.seed)
-        if config.deterministic:
-            import open3d as o3d
-
-            o3d.utility.set_max_threads(1)
+        prepare(config)
         log.info("slam-app %s: %s (%d frames, %s layout) -> %s", __version__, dataset.root, len(dataset),
                  dataset.layout, out_dir)
-        files["config"] = atomic_write_text(out_dir / "config.yaml", dump_config(config))
-        if len(dataset) < 2:
-            raise SlamError(f"{dataset.root}: {len(dataset)} frame(s) selected; tracking needs at least 2")
-
-        tracking = _track(dataset, config, progress, timings)
+        files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
+        tracking = track(dataset, config, progress, timings)
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
-
-        loops, loop_report = _detect_loops(tracking, config, out_dir, progress, timings)
-        graph_result = _optimise(tracking, loops, config, timings)
-        loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
-        files.update(_write_loops(out_dir, loop_report, graph_result))
-        frame_poses = propagate_to_frames(
-            tracking.frame_poses, tracking.frame_keyframe, _keyframe_poses(tracking), graph_result.poses
-        )
-        files.update(_write_trajectories(out_dir, tracking, frame_poses, graph_result.poses))
-        files.update(_write_pose_graph(out_dir, tracking, loops, graph_result))
-
-        files["mesh"] = _fuse(dataset, frame_poses, tracking, config, out_dir, progress, timings)
-
-        trajectory = Trajectory(tracking.timestamps, frame_poses)
-        keyframe_trajectory = Trajectory(
-            np.array([kf.timestamp for kf in tracking.keyframes]), graph_result.poses
-        )
-        metrics = _metrics(dataset, tracking, graph_result, trajectory, timings)
-        metrics["loops"] = {k: v for k, v in loop_report.items() if k not in ("rows", "topology")}
-        files["metrics"] = atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2))
-        return RunResult(out_dir, trajectory, keyframe_trajectory, metrics, files)
+        descriptors = None
+        if config.loops.mode != "none":
+            descriptors = describe(tracking, config, out_dir / "cache", progress, timings)
+        verifier = _new_verifier(tracking, config)
+        result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings)
+        result.files = {**files, **result.files}
+        return result
     finally:
         logging.getLogger("slam").removeHandler(handler)
         handler.close()
 
 
+def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descriptors, verifier, config: SlamConfig,
+                        out_dir: Path, progress: bool, timings: dict, mesh: bool = True) -> RunResult:
+    """Everything after tracking, for one loop mode: detect (on ``descriptors``), verify (with
+    ``verifier``, whose caches may be shared between modes), optimise, write the run folder,
+    fuse the mesh (unless ``mesh`` is False) and the metrics. ``timings`` holds the stages
+    already done (tracking, description) and receives this call's."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings = dict(timings)
+    files: dict[str, Path] = {}
+    loops, loop_report = _detect_loops(tracking, descriptors, verifier, config, progress, timings)
+    errors = _edge_errors(loops, tracking, dataset)
+    graph_result = _optimise(tracking, loops, config, timings)
+    loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
+    false_loops = false_edges(errors, config)
+    loop_report.update(_judge_edges(loops, graph_result.kept_loops, errors, false_loops))
+    files.update(_write_loops(out_dir, loop_report, graph_result, errors))
+    frame_poses = propagate_to_frames(
+        tracking.frame_poses, tracking.frame_keyframe, _keyframe_poses(tracking), graph_result.poses
+    )
+    files.update(_write_trajectories(out_dir, tracking, frame_poses, graph_result.poses))
+    files.update(_write_pose_graph(out_dir, tracking, loops, graph_result))
+    if mesh:
+        files["mesh"] = _fuse(dataset, frame_poses, tracking, config, out_dir, progress, timings)
+
+    trajectory = Trajectory(tracking.timestamps, frame_poses)
+    keyframe_trajectory = Trajectory(np.array([kf.timestamp for kf in tracking.keyframes]), graph_result.poses)
+    metrics = _metrics(dataset, tracking, graph_result, trajectory, timings)
+    metrics["loops"] = {k: v for k, v in loop_report.items() if k not in ("rows", "topology", "candidate_list")}
+    files["metrics"] = atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2))
+    return RunResult(out_dir, trajectory, keyframe_trajectory, metrics, files, loops,
+                     list(graph_result.kept_loops), loop_report.get("candidate_list", []), errors, false_loops)
+
+
 # -- stages -------------------------------------------------------------------------------------
-def _track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dict) -> TrackingOutput:
+def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dict) -> TrackingOutput:
+    """Track ``dataset`` (at least 2 frames, else SlamError); its time goes to timings['tracking']."""
+    if len(dataset) < 2:
+        raise SlamError(f"{dataset.root}: {len(dataset)} frame(s) selected; tracking needs at least 2")
     tracking = track_dataset(dataset, config.tracking, progress=progress)
     timings["tracking"] = tracking.seconds
     log.info(
@@ -133,48 +167,106 @@ def _track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: di
     return tracking
 
 
-def _detect_loops(tracking: TrackingOutput, config: SlamConfig, out_dir: Path, progress: bool,
+def describe(tracking: TrackingOutput, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict):
+    """Global/local descriptors of the keyframes (None below 3 keyframes: nothing to close)."""
+    if len(tracking.keyframes) < 3:
+        return None
+    from slam.frontend.descriptors import describe_keyframes
+
+    start = time.perf_counter()
+    descriptors = describe_keyframes(tracking.keyframes, config.descriptors, cache_dir=cache_dir, progress=progress)
+    timings["description"] = time.perf_counter() - start
+    return descriptors
+
+
+def _new_verifier(tracking: TrackingOutput, config: SlamConfig):
+    from slam.frontend.verify import Verifier
+
+    return Verifier(tracking.keyframes, config.verify)
+
+
+def _detect_loops(tracking: TrackingOutput, descriptors, verifier, config: SlamConfig, progress: bool,
                   timings: dict) -> tuple[list[LoopEdge], dict]:
     """Candidates of the configured mode, the best ``verify.max_candidates`` verified; returns
     the verified edges and a report of every candidate's fate (for loops.csv / metrics)."""
     from tqdm import tqdm
 
     report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
-    start = time.perf_counter()
     keyframes = tracking.keyframes
-    if config.loops.mode == "none" or len(keyframes) < 3:
-        timings["loops"] = time.perf_counter() - start
+    if config.loops.mode == "none" or descriptors is None or len(keyframes) < 3:
+        timings.pop("description", None)
         return [], report
-    from slam.frontend.descriptors import describe_keyframes
     from slam.frontend.loops import detect_loops
-    from slam.frontend.verify import Verifier
 
-    descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=out_dir / "cache", progress=progress)
+    start = time.perf_counter()
     detection = detect_loops(config.loops.mode, keyframes, descriptors, config.loops)
+    timings["detection"] = time.perf_counter() - start
     report["candidates"] = len(detection.candidates)
+    report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology
-    verifier = Verifier(keyframes, config.verify)
     chosen = detection.candidates[: config.verify.max_candidates]
     injected = _false_candidates(keyframes, chosen, config)
     chosen = chosen + injected
     report["injected"] = len(injected)
     edges: list[LoopEdge] = []
+    rejections: dict[str, int] = {}
     for candidate in tqdm(chosen, desc="verification", unit="candidate", disable=not progress):
         result = verifier.verify(candidate)
         if isinstance(result, LoopEdge):
             edges.append(result)
             report["rows"].append((candidate, "verified", ""))
         else:
+            gate = result.reason.split(":")[0]
+            rejections[gate] = rejections.get(gate, 0) + 1
             report["rows"].append((candidate, "rejected", result.reason))
-    for candidate in detection.candidates[len(chosen):]:
+    for candidate in detection.candidates[len(chosen) - len(injected):]:
         report["rows"].append((candidate, "not verified", f"beyond verify.max_candidates={config.verify.max_candidates}"))
     report["verified"] = len(edges)
-    report["rejections"] = dict(verifier.rejections)
-    timings["loops"] = time.perf_counter() - start
-    log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s) in %.1f s",
-             config.loops.mode, len(detection.candidates), len(edges), len(chosen), verifier.rejections,
-             timings["loops"])
+    report["rejections"] = rejections
+    timings["verification"] = verifier.cost([(c.i, c.j) for c in chosen])
+    log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s); detection %.1f s, "
+             "verification %.1f s", config.loops.mode, len(detection.candidates), len(edges), len(chosen),
+             rejections, timings["detection"], timings["verification"])
     return edges, report
+
+
+def _edge_errors(edges: list[LoopEdge], tracking: TrackingOutput, dataset: RGBDDataset
+                 ) -> dict[tuple[int, int], tuple[float, float]]:
+    """(metres, degrees) between each edge's T_ij and the ground-truth relative pose, for the
+    edges whose two keyframes have ground truth."""
+    from slam.frontend.tracking import rotation_angle_deg
+
+    if dataset.ground_truth is None:
+        return {}
+    errors = {}
+    for edge in edges:
+        a, b = (tracking.keyframes[k].frame_index for k in (edge.i, edge.j))
+        if not (dataset.has_ground_truth[a] and dataset.has_ground_truth[b]):
+            continue
+        truth = np.linalg.inv(dataset.frame_poses[a]) @ dataset.frame_poses[b]
+        delta = np.linalg.inv(truth) @ edge.T_ij
+        errors[(edge.i, edge.j)] = (float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta[:3, :3]))
+    return errors
+
+
+def false_edges(errors: dict[tuple[int, int], tuple[float, float]], config: SlamConfig) -> set[tuple[int, int]]:
+    """The judged edges off the ground truth by more than loop_eval.edge_max_error_m / _deg."""
+    limit_m, limit_deg = config.loop_eval.edge_max_error_m, config.loop_eval.edge_max_error_deg
+    return {pair for pair, (m, deg) in errors.items() if m > limit_m or deg > limit_deg}
+
+
+def _judge_edges(edges: list[LoopEdge], kept: list[tuple[int, int]],
+                 errors: dict[tuple[int, int], tuple[float, float]], false: set[tuple[int, int]]) -> dict:
+    """Counts of verified / kept edges that agree with ground truth; None without ground truth."""
+    if not errors and edges:
+        return {"verified_true": None, "verified_false": None, "accepted_false": None, "judged": 0}
+    kept_set = set(kept)
+    return {
+        "verified_true": len(errors) - len(false),
+        "verified_false": len(false),
+        "accepted_false": len(false & kept_set),
+        "judged": len(errors),
+    }
 
 
 def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:
@@ -197,22 +289,26 @@ def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:
     return pairs
 
 
-def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult) -> dict[str, Path]:
-    """loops.csv: every candidate with its fate; topology.json for the hierarchical mode."""
+def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
+                 errors: dict[tuple[int, int], tuple[float, float]]) -> dict[str, Path]:
+    """loops.csv: every candidate with its fate (and, for verified ones with ground truth,
+    the edge's error in metres and degrees); topology.json for the hierarchical mode."""
     import csv
     import io
 
     kept, pruned = set(graph.kept_loops), set(graph.pruned_loops)
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["i", "j", "score", "fate", "reason"])
+    writer.writerow(["i", "j", "score", "fate", "reason", "gt_error_m", "gt_error_deg"])
     for candidate, fate, reason in report["rows"]:
         pair = (candidate.i, candidate.j)
         if fate == "verified":
             fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
         if candidate.why.get("mode") == "injected":
             reason = f"injected false candidate; {reason}".rstrip("; ")
-        writer.writerow([candidate.i, candidate.j, f"{candidate.score:.6f}", fate, reason])
+        error = errors.get(pair) if fate != "rejected" else None
+        extra = [f"{error[0]:.4f}", f"{error[1]:.2f}"] if error else ["", ""]
+        writer.writerow([candidate.i, candidate.j, f"{candidate.score:.6f}", fate, reason, *extra])
     files = {"loops": atomic_write_text(out_dir / "loops.csv", buffer.getvalue())}
     if report.get("topology") is not None:
         files["topology"] = atomic_write_text(out_dir / "topology.json", json.dumps(report["topology"]))
@@ -323,7 +419,7 @@ def _versions() -> dict:
     return versions
 
 
-def _attach_run_log(path: Path) -> logging.Handler:
+def attach_run_log(path: Path) -> logging.Handler:
     handler = logging.FileHandler(path, mode="w")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     handler.setLevel(logging.DEBUG)

@@ -19,8 +19,10 @@ The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
+import time
 from dataclasses import dataclass, field
 from typing import Optional, Union
 
@@ -45,27 +47,52 @@ class _Features:
 
 @dataclass
 class Verifier:
-    """Verifies candidates between keyframes; caches features and point clouds per keyframe."""
+    """Verifies candidates between keyframes; caches features and point clouds per keyframe
+    and the outcome of every pair, so modes compared on the same keyframes verify a pair once.
+
+    feature_seconds[keyframe id] and pair_seconds[(i, j)] record what the work cost when it was
+    done, so :meth:`cost` can charge a set of pairs what it would cost without the caches.
+    """
 
     keyframes: list[Keyframe]
     config: VerifyConfig
     _features: dict[int, _Features] = field(default_factory=dict)
     _clouds: dict[int, o3d.geometry.PointCloud] = field(default_factory=dict)
+    _results: dict[tuple[int, int], Union[LoopEdge, Rejection]] = field(default_factory=dict)
     rejections: dict[str, int] = field(default_factory=dict)
+    feature_seconds: dict[int, float] = field(default_factory=dict)
+    pair_seconds: dict[tuple[int, int], float] = field(default_factory=dict)
 
     def verify(self, candidate: LoopCandidate) -> Union[LoopEdge, Rejection]:
         """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection."""
         i, j = candidate.i, candidate.j
-        result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
+        result = self._results.get((i, j))
+        if result is None:
+            self.features(self.keyframes[i])
+            self.features(self.keyframes[j])
+            start = time.perf_counter()
+            result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
+            self.pair_seconds[(i, j)] = time.perf_counter() - start
+            self._results[(i, j)] = result
+        elif isinstance(result, LoopEdge):
+            result = dataclasses.replace(result, score=candidate.score)
         if isinstance(result, Rejection):
             gate = result.reason.split(":")[0]
             self.rejections[gate] = self.rejections.get(gate, 0) + 1
         return result
 
+    def cost(self, pairs: list[tuple[int, int]]) -> float:
+        """Seconds verifying ``pairs`` took, counting each keyframe's features once, as if no
+        earlier caller had filled the caches (a fair time per loop mode)."""
+        touched = {k for pair in pairs for k in pair}
+        return (sum(self.pair_seconds.get(tuple(p), 0.0) for p in pairs)
+                + sum(self.feature_seconds.get(k, 0.0) for k in touched))
+
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe) -> _Features:
         cached = self._features.get(keyframe.id)
         if cached is None:
+            start = time.perf_counter()
             cfg = self.config
             rgb = keyframe.rgb
             if cfg.feature_scale != 1.0:
@@ -76,6 +103,7 @@ class Verifier:
                 uv = (uv + 0.5) / cfg.feature_scale - 0.5
             cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
             self._features[keyframe.id] = cached
+            self.feature_seconds[keyframe.id] = time.perf_counter() - start
         return cached
 
     def _verify(self, kf_i: Keyframe, kf_j: Keyframe, score: float) -> Union[LoopEdge, Rejection]:
@@ -142,6 +170,7 @@ class Verifier:
     def _cloud(self, keyframe: Keyframe) -> o3d.geometry.PointCloud:
         cached = self._clouds.get(keyframe.id)
         if cached is None:
+            start = time.perf_counter()
             cfg = self.config
             k = keyframe.intrinsics
             rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
