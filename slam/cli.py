@@ -233,6 +233,50 @@ def compare_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, config_file
     click.echo(f"report:    {comparison.files['report']}")
 
 
+@cli.group("experiment")
+def experiment_group() -> None:
+    """Experiments of the HUTS paper (see each command's --help)."""
+
+
+@experiment_group.command("noisy-odometry")
+@click.argument("dataset_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output folder (default: runs/<dataset>-<time>-noisy-odometry)")
+@click.option("--modes", default="retrieval,bow,hierarchical", show_default=True, help="comma-separated loop modes")
+@click.option("--translation-mean", type=float, default=None, help="mean translation noise per step and axis (m)")
+@click.option("--translation-sigma", type=float, default=None, help="its standard deviation (m) [config: 0.02]")
+@click.option("--rotation-mean", type=float, default=None, help="mean rotation noise per step and axis (deg)")
+@click.option("--rotation-sigma", type=float, default=None, help="its standard deviation (deg) [config: 1.0]")
+@click.option("--seeds", type=int, default=None, help="noise draws averaged [config: 5]")
+@click.option("--no-real-odometry", is_flag=True, help="skip the table with the dataset's tracked odometry")
+@_dataset_options
+@click.option("--max-frames", type=int, default=None, help="use at most this many frames")
+@click.option("--no-progress", is_flag=True, help="no progress bars")
+@_handle_errors
+def noisy_odometry_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, translation_mean: float | None,
+                       translation_sigma: float | None, rotation_mean: float | None, rotation_sigma: float | None,
+                       seeds: int | None, no_real_odometry: bool, config_file: Path | None,
+                       overrides: tuple[str, ...], max_frames: int | None, no_progress: bool, **dataset: Any) -> None:
+    """Ground-truth odometry plus Gaussian noise, optimised with each mode's verified loops: APE table."""
+    from slam.compare import parse_modes
+    from slam.experiment import noisy_odometry_experiment
+    from slam.io import open_dataset
+    from slam.pipeline import check_out_dir, default_out_dir
+
+    noise = {"translation_mean": translation_mean, "translation_sigma": translation_sigma,
+             "rotation_mean_deg": rotation_mean, "rotation_sigma_deg": rotation_sigma, "seeds": seeds}
+    extra = [f"experiment.noisy_odometry.{k}={v}" for k, v in noise.items() if v is not None]
+    config = _limit_frames(_resolve_config(config_file, (*overrides, *extra), **dataset), max_frames)
+    names = parse_modes(modes)
+    ds = open_dataset(dataset_dir, config.dataset)
+    out_dir = out_dir or default_out_dir(ds.root).with_name(default_out_dir(ds.root).name + "-noisy-odometry")
+    check_out_dir(out_dir, ds.root)
+    result = noisy_odometry_experiment(ds, config, names, out_dir, progress=not no_progress,
+                                       real_odometry=not no_real_odometry)
+    click.echo(result.text, nl=False)
+    click.echo(f"results in {result.out_dir} (noisy_odometry.json, noisy_odometry.md, ape.png)")
+
+
 @cli.command("evaluate")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--gt", "gt_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -269,31 +313,44 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
     )
 
 
+DEMO_SETTINGS = ("tracking.scale=1.0", "tracking.keyframe_scale=1.0")
+
+
 @cli.command("demo")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/demo"), show_default=True)
 @click.option("--scene", default="room", show_default=True)
-@click.option("--frames", "n_frames", type=int, default=300, show_default=True, help="frames to render (0: the whole walk)")
+@click.option("--frames", "n_frames", type=int, default=0, show_default=True, help="frames to render (0: the whole walk)")
+@click.option("--stride", type=int, default=3, show_default=True, help="process every n-th rendered frame")
+@click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True, help="loop modes compared")
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @_handle_errors
-def demo_cmd(out_dir: Path, scene: str, n_frames: int | None, no_progress: bool) -> None:
-    """Render the built-in synthetic scene, run the SLAM on it and evaluate it."""
+def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, no_progress: bool) -> None:
+    """Render the built-in synthetic scene (320x240), run the SLAM with every loop mode on it
+    and compare them: table, meshes, trajectories and report.html."""
+    from slam.compare import compare_modes, parse_modes
     from slam.eval.evaluate import evaluate_run, format_evaluation
     from slam.io import open_dataset
-    from slam.pipeline import run
     from slam.synth import render_dataset
 
+    names = parse_modes(modes)
     data_dir = out_dir / f"synth_{scene}"
-    rendered = render_dataset(data_dir, scene=scene, seed=0, n_frames=n_frames or None,
+    rendered = render_dataset(data_dir, scene=scene, seed=0, width=320, height=240, n_frames=n_frames or None,
                               progress=not no_progress, overwrite=True)
     click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
-    config = SlamConfig()
-    result = run(open_dataset(data_dir, config.dataset), config, out_dir / "run", progress=not no_progress)
-    click.echo(_summary(result))
-    evaluation = evaluate_run(result.out_dir)
+    # Rendered at 320x240, so tracking runs at full resolution (what 640x480 at scale 0.5 gives).
+    config = load_config(None, [*DEMO_SETTINGS, f"dataset.stride={stride}"])
+    comparison = compare_modes(open_dataset(data_dir, config.dataset), config, names, out_dir / "compare",
+                               progress=not no_progress)
+    click.echo(comparison.table, nl=False)
+    best = "hierarchical" if "hierarchical" in comparison.runs else names[-1]
+    run_dir = comparison.runs[best].out_dir
+    evaluation = evaluate_run(run_dir)
+    click.echo(f"{best} run: {run_dir}")
     click.echo(format_evaluation(evaluation.metrics))
-    click.echo(f"mesh:       {result.files['mesh']}")
-    click.echo(f"trajectory: {result.files['trajectory']}")
+    click.echo(f"mesh:       {comparison.runs[best].files['mesh']}")
+    click.echo(f"trajectory: {comparison.runs[best].files['trajectory']}")
     click.echo("plots:      " + ", ".join(str(p) for p in evaluation.plots))
+    click.echo(f"report:     {comparison.files['report']}  (open it in a browser)")
 
 
 def main() -> None:

@@ -103,7 +103,7 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         files["tracking"] = out_dir / "tracking.tum"
         descriptors = None
         if any(m != "none" for m in modes):
-            descriptors = describe(tracking, config, out_dir / "cache", progress, shared)
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared)
         from slam.frontend.verify import Verifier
 
         verifier = Verifier(tracking.keyframes, config.verify)

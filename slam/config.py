@@ -109,6 +109,12 @@ class PoseGraphConfig(_Closed):
                     "are not pruned on their initial residual; 0 = plain Open3D",
     )
     graduated_factor: float = Field(4.0, gt=1, description="widening of the kernel per graduated step")
+    max_loop_residual_m: float = Field(
+        0.05, gt=0,
+        description="after optimisation, a kept loop edge off the optimised poses by more than this "
+                    "(m) is removed and the graph re-optimised (RTAB-Map's RGBD/OptimizeMaxError idea)",
+    )
+    max_loop_residual_deg: float = Field(2.0, gt=0, description="... or by more than this (deg)")
 
 
 class MappingConfig(_Closed):
@@ -427,6 +433,23 @@ class VerifyConfig(_Closed):
     )
 
 
+class NoisyOdometryConfig(_Closed):
+    """`slam-app experiment noisy-odometry`: ground-truth keyframe odometry with Gaussian noise
+    added to every step (translation per axis, rotation as a rotation vector per axis)."""
+
+    translation_mean: float = Field(0.0, description="mean of the translation noise per step and axis (m)")
+    translation_sigma: float = Field(0.02, ge=0, description="its standard deviation (m)")
+    rotation_mean_deg: float = Field(0.0, description="mean of the rotation noise per step and axis (deg)")
+    rotation_sigma_deg: float = Field(1.0, ge=0, description="its standard deviation (deg)")
+    seeds: int = Field(5, ge=1, description="noise draws (seeds 0 .. seeds-1); the table averages over them")
+
+
+class ExperimentConfig(_Closed):
+    """Settings of the experiments (`slam-app experiment ...`)."""
+
+    noisy_odometry: NoisyOdometryConfig = NoisyOdometryConfig()
+
+
 class SlamConfig(_Closed):
     """The root config of a run."""
 
@@ -444,6 +467,7 @@ class SlamConfig(_Closed):
     descriptors: DescriptorConfig = DescriptorConfig()
     loops: LoopsConfig = LoopsConfig()
     loop_eval: LoopEvalConfig = LoopEvalConfig()
+    experiment: ExperimentConfig = ExperimentConfig()
 
 
 def load_config(path: Path | None = None, overrides: list[str] | None = None) -> SlamConfig:

@@ -106,7 +106,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
         descriptors = None
         if config.loops.mode != "none":
-            descriptors = describe(tracking, config, out_dir / "cache", progress, timings)
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings)
         verifier = _new_verifier(tracking, config)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings)
         result.files = {**files, **result.files}
@@ -126,7 +126,7 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = dict(timings)
     files: dict[str, Path] = {}
-    loops, loop_report = _detect_loops(tracking, descriptors, verifier, config, progress, timings)
+    loops, loop_report = find_loops(tracking.keyframes, descriptors, verifier, config, progress, timings)
     errors = _edge_errors(loops, tracking, dataset)
     graph_result = _optimise(tracking, loops, config, timings)
     loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
@@ -167,14 +167,14 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
     return tracking
 
 
-def describe(tracking: TrackingOutput, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict):
+def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict):
     """Global/local descriptors of the keyframes (None below 3 keyframes: nothing to close)."""
-    if len(tracking.keyframes) < 3:
+    if len(keyframes) < 3:
         return None
     from slam.frontend.descriptors import describe_keyframes
 
     start = time.perf_counter()
-    descriptors = describe_keyframes(tracking.keyframes, config.descriptors, cache_dir=cache_dir, progress=progress)
+    descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=cache_dir, progress=progress)
     timings["description"] = time.perf_counter() - start
     return descriptors
 
@@ -185,14 +185,13 @@ def _new_verifier(tracking: TrackingOutput, config: SlamConfig):
     return Verifier(tracking.keyframes, config.verify)
 
 
-def _detect_loops(tracking: TrackingOutput, descriptors, verifier, config: SlamConfig, progress: bool,
-                  timings: dict) -> tuple[list[LoopEdge], dict]:
+def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,
+               timings: dict) -> tuple[list[LoopEdge], dict]:
     """Candidates of the configured mode, the best ``verify.max_candidates`` verified; returns
     the verified edges and a report of every candidate's fate (for loops.csv / metrics)."""
     from tqdm import tqdm
 
     report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
-    keyframes = tracking.keyframes
     if config.loops.mode == "none" or descriptors is None or len(keyframes) < 3:
         timings.pop("description", None)
         return [], report

@@ -242,6 +242,7 @@ def optimise_pose_graph(graph: _reg.PoseGraph, config: PoseGraphConfig | None = 
             reference_node=config.reference_node,
         )
         _reg.global_optimization(work, method, criteria, option)
+        work = _drop_inconsistent_loops(work, method, criteria, option, config)
 
     kept_idx = _surviving_edges(graph, work)
     kept, pruned, confidence = [], [], {}
@@ -265,6 +266,36 @@ def optimise_keyframes(
     """:func:`build_pose_graph` then :func:`optimise_pose_graph` with the same config."""
     config = config or PoseGraphConfig()
     return optimise_pose_graph(build_pose_graph(keyframe_poses, odometry_edges, loop_edges, config), config)
+
+
+def _drop_inconsistent_loops(work: _reg.PoseGraph, method, criteria, option, config: PoseGraphConfig) -> _reg.PoseGraph:
+    """RTAB-Map's check after optimisation: a kept loop whose residual against the optimised
+    poses exceeds ``max_loop_residual_m`` / ``max_loop_residual_deg`` disagrees with the rest of
+    the graph although the line process kept it. The worst such loop is removed and the graph
+    re-optimised, one at a time (a wrong loop bends its neighbours too), until all agree."""
+    while True:
+        residuals = edge_residuals(work)
+        worst, worst_ratio = -1, 1.0
+        for k, e in enumerate(work.edges):
+            if not e.uncertain:
+                continue
+            metres = float(np.linalg.norm(residuals[k, 3:]))
+            degrees = float(np.degrees(np.linalg.norm(residuals[k, :3])))
+            ratio = max(metres / config.max_loop_residual_m, degrees / config.max_loop_residual_deg)
+            if ratio > worst_ratio:
+                worst, worst_ratio = k, ratio
+        if worst < 0:
+            return work
+        e = work.edges[worst]
+        log.info("loop (%d, %d) disagrees with the optimised graph by %.3f m / %.2f deg: removed",
+                 e.target_node_id, e.source_node_id, np.linalg.norm(residuals[worst, 3:]),
+                 np.degrees(np.linalg.norm(residuals[worst, :3])))
+        slimmer = _copy_graph(work)
+        del slimmer.edges[worst]
+        for edge in slimmer.edges:
+            edge.confidence = 1.0
+        _reg.global_optimization(slimmer, method, criteria, option)
+        work = slimmer
 
 
 def _copy_graph(graph: _reg.PoseGraph) -> _reg.PoseGraph:

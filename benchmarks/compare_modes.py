@@ -1,0 +1,103 @@
+"""Loop-closure modes inside the SLAM, and the noisy-odometry experiment, on several datasets.
+
+Runs `slam-app compare` (library call, no meshes unless --mesh) and, with --noisy, the
+noisy-odometry experiment on each dataset, then prints one table of ATE / verified / false
+loops per dataset and mode, and (with --noisy) the mean APE table. Issue 5's targets are
+printed as checks: hierarchical ATE below none / retrieval / bow; no false edge kept;
+hierarchical < bow < noisy input in mean APE.
+
+    python benchmarks/compare_modes.py                      # fr1_rpy, cabinet, three rendered scenes
+    python benchmarks/compare_modes.py tum_fr1_rpy synth:office:600 --noisy --out /tmp/cmp
+
+Datasets: folder names under the data folder ($SLAM_APP_DATA or ../shared/data), paths, or
+``synth:SCENE[:FRAMES]`` (rendered once into --out and reused). Overrides: --set KEY=VALUE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from _common import data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+
+DEFAULT = ["tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "synth:room:600", "synth:office:600", "synth:apartment:600"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="*", default=DEFAULT)
+    parser.add_argument("--out", type=Path, default=Path("/tmp/slam-app-compare"))
+    parser.add_argument("--modes", default="none,retrieval,bow,hierarchical")
+    parser.add_argument("--mesh", action="store_true", help="also fuse each mode's mesh")
+    parser.add_argument("--noisy", action="store_true", help="also run the noisy-odometry experiment")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args()
+
+    from slam.compare import compare_modes, parse_modes
+    from slam.config import load_config
+    from slam.experiment import INPUT_ROW, noisy_odometry_experiment
+    from slam.io import open_dataset
+
+    print(machine_line(), flush=True)
+    modes = parse_modes(args.modes)
+    config = load_config(None, args.overrides)
+    rows, noisy_rows, checks = [], [], []
+    for spec in args.datasets:
+        if parse_synthetic(spec):
+            folder = render_synthetic(spec, args.out / "data")
+        else:
+            folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
+        name = spec.replace(":", "_")
+        dataset = open_dataset(folder, config.dataset)
+        start = time.perf_counter()
+        comparison = compare_modes(dataset, config, modes, args.out / name, progress=False, mesh=args.mesh)
+        print(f"# {spec}: compared in {time.perf_counter() - start:.0f} s -> {comparison.out_dir}", flush=True)
+        for mode, r in comparison.rows.items():
+            rows.append([spec, mode, r["ate_rmse"], r["ate_max"], r["candidates"], r["verified"],
+                         r["verified_false"], r["accepted"], r["accepted_false"], r["loop_precision"],
+                         r["time_s"]])
+        checks += _ate_checks(spec, comparison.rows)
+        if args.noisy:
+            result = noisy_odometry_experiment(dataset, config, [m for m in modes if m != "none"],
+                                               args.out / f"{name}-noisy", progress=False)
+            for table, entries in result.tables.items():
+                for mode, e in entries.items():
+                    noisy_rows.append([spec, table, mode, e["ape_min"], e["ape_mean"], e["ape_max"],
+                                       e.get("verified_loops")])
+            t = result.tables["noisy_odometry"]
+            if "hierarchical" in t and "bow" in t:
+                ok = t["hierarchical"]["ape_mean"] < t["bow"]["ape_mean"] < t[INPUT_ROW]["ape_mean"]
+                checks.append(f"{spec}: noisy odometry hierarchical < bow < input (mean APE): "
+                              f"{'yes' if ok else 'NO'} ({t['hierarchical']['ape_mean']:.4f} / "
+                              f"{t['bow']['ape_mean']:.4f} / {t[INPUT_ROW]['ape_mean']:.4f})")
+    print()
+    print(format_table(["dataset", "mode", "ATE RMSE (m)", "ATE max (m)", "candidates", "verified", "false",
+                        "kept", "false kept", "loop P", "time (s)"], rows))
+    if noisy_rows:
+        print()
+        print(format_table(["dataset", "odometry", "row", "APE min", "APE mean", "APE max", "verified loops"],
+                           noisy_rows))
+    print()
+    for line in checks:
+        print("# " + line)
+    (args.out / "summary.json").write_text(json.dumps({"rows": rows, "noisy": noisy_rows, "checks": checks},
+                                                      indent=1, default=str))
+
+
+def _ate_checks(spec: str, rows: dict) -> list[str]:
+    lines = []
+    if "hierarchical" in rows and rows["hierarchical"]["ate_rmse"] is not None:
+        h = rows["hierarchical"]["ate_rmse"]
+        for other in ("none", "retrieval", "bow"):
+            if other in rows and rows[other]["ate_rmse"] is not None:
+                o = rows[other]["ate_rmse"]
+                lines.append(f"{spec}: hierarchical ATE {h:.4f} < {other} {o:.4f}: {'yes' if h < o else 'NO'}")
+    kept_false = sum(r["accepted_false"] or 0 for r in rows.values())
+    lines.append(f"{spec}: false edges kept over all modes: {kept_false}")
+    return lines
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,180 @@
+"""`slam-app compare` and `slam-app experiment noisy-odometry` on a short rendered clip: shared
+tracking, the per-mode folders, the comparison files and report, and the experiment's maths."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from slam.cli import cli
+from slam.compare import compare_modes, parse_modes
+from slam.config import NoisyOdometryConfig, load_config
+from slam.errors import SlamError
+from slam.experiment import INPUT_ROW, ape_stats, chain, noisy_odometry_experiment, noisy_steps
+from slam.io import open_dataset
+from slam.io.trajectory import read_tum
+from slam.synth import render_dataset
+
+FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size=0.02"]
+# A 1.5 s clip has no real loop; a 0.3 s temporal window lets the detectors propose nearby
+# keyframes, so detection, verification and optimisation all have work to do.
+NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3"]
+REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "time_s"}
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "room"
+    render_dataset(out, scene="room", seed=0, width=320, height=240, n_frames=45, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def comparison(room, tmp_path_factory):
+    config = load_config(None, [*FAST, *NEAR])
+    out = tmp_path_factory.mktemp("compare") / "cmp"
+    return compare_modes(open_dataset(room, config.dataset), config, ["none", "retrieval", "bow"], out,
+                         progress=False, mesh=False)
+
+
+def test_comparison_json_has_every_mode_and_the_required_keys(comparison):
+    data = json.loads((comparison.out_dir / "comparison.json").read_text())
+    assert list(data) == ["none", "retrieval", "bow"]
+    for mode, row in data.items():
+        assert REQUIRED <= set(row), mode
+        assert row["ate_rmse"] is not None and 0 < row["ate_rmse"] < 0.1
+        assert row["verified"] <= row["candidates"]
+        assert row["verified_true"] + row["verified_false"] == row["verified"]
+    assert data["none"]["candidates"] == 0 and data["none"]["time_s"] < 0.1  # optimisation only
+    assert data["retrieval"]["candidates"] >= 1 and data["retrieval"]["verified"] >= 1
+
+
+def test_modes_share_one_tracking_and_differ_only_after_it(comparison):
+    data = comparison.rows
+    # Same tracked trajectory under every mode: the tracking-only ATE is identical.
+    assert len({row["ate_tracking_only"] for row in data.values()}) == 1
+    # Without loops the optimised trajectory is the tracked one.
+    tracked = read_tum(comparison.out_dir / "tracking.tum")
+    none = read_tum(comparison.out_dir / "none" / "trajectory.tum")
+    assert np.allclose(tracked.poses, none.poses, atol=1e-9)
+    assert data["none"]["ate_rmse"] == pytest.approx(data["none"]["ate_tracking_only"])
+    # The shared stages are reported once and equally for every mode that used them.
+    assert data["retrieval"]["stage_s"]["tracking"] == data["bow"]["stage_s"]["tracking"]
+    assert data["retrieval"]["stage_s"]["description"] == data["bow"]["stage_s"]["description"]
+    assert "description" not in data["none"]["stage_s"]
+
+
+def test_each_mode_has_a_full_run_folder(comparison):
+    for mode in ("none", "retrieval", "bow"):
+        folder = comparison.out_dir / mode
+        for name in ("trajectory.tum", "keyframes.tum", "loops.csv", "pose_graph.json", "metrics.json",
+                     "config.yaml"):
+            assert (folder / name).is_file(), (mode, name)
+        assert load_config(folder / "config.yaml").loops.mode == mode
+    rows = (comparison.out_dir / "retrieval" / "loops.csv").read_text().splitlines()
+    assert len(rows) == 1 + comparison.rows["retrieval"]["candidates"]
+
+
+def test_report_and_pictures(comparison):
+    out = comparison.out_dir
+    for name in ("comparison.md", "trajectories.png", "pr_curves.png", "view_angles.png", "report.html"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 3  # self-contained: every picture embedded
+    assert "http://" not in page and "https://" not in page  # nothing fetched when opened offline
+    for mode in ("none", "retrieval", "bow"):
+        assert f"<td>{mode}</td>" in page
+    table = (out / "comparison.md").read_text()
+    assert "| retrieval |" in table and "ATE RMSE" in table
+
+
+def test_verification_is_shared_and_charged_per_mode(comparison):
+    data = comparison.rows
+    # Both modes verified their own candidates and were charged for them (not zero because the
+    # other mode happened to fill the caches first).
+    for mode in ("retrieval", "bow"):
+        if data[mode]["verified"] + sum(data[mode]["rejections"].values()):
+            assert data[mode]["stage_s"]["verification"] > 0.05
+
+
+def test_parse_modes_refuses_bad_lists():
+    assert parse_modes("none, bow") == ["none", "bow"]
+    for bad in ("nonsense", "", "bow,bow"):
+        with pytest.raises(SlamError):
+            parse_modes(bad)
+
+
+def test_compare_cli_says_what_is_wrong(room, tmp_path):
+    result = CliRunner().invoke(cli, ["compare", str(room), "-o", str(tmp_path / "x"), "--modes", "none,magic"])
+    assert result.exit_code == 1 and "unknown loop mode" in result.output and "magic" in result.output
+    result = CliRunner().invoke(cli, ["compare", str(room), "-o", str(room / "inside")])
+    assert result.exit_code == 1 and "inside the dataset" in result.output
+
+
+# -- the noisy-odometry experiment ----------------------------------------------------------------
+def _walk(n: int = 12) -> np.ndarray:
+    poses = []
+    for k in range(n):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", 10 * k, degrees=True).as_matrix()
+        T[:3, 3] = [np.cos(k / 3), np.sin(k / 3), 0.1 * k]
+        poses.append(T)
+    return np.array(poses)
+
+
+def test_noiseless_steps_chain_back_to_the_ground_truth():
+    gt = _walk()
+    steps = noisy_steps(gt, NoisyOdometryConfig(translation_sigma=0, rotation_sigma_deg=0), seed=3)
+    assert np.allclose(chain(gt[0], steps), gt, atol=1e-9)
+    assert ape_stats(gt, gt).max < 1e-9
+
+
+def test_noise_has_the_configured_mean_and_sigma():
+    gt = np.repeat(np.eye(4)[None], 4001, axis=0)
+    noise = NoisyOdometryConfig(translation_mean=0.01, translation_sigma=0.02, rotation_mean_deg=0.5,
+                                rotation_sigma_deg=1.0)
+    steps = np.array(noisy_steps(gt, noise, seed=0))
+    t = steps[:, :3, 3]
+    r = np.degrees(Rotation.from_matrix(steps[:, :3, :3]).as_rotvec())
+    assert np.allclose(t.mean(0), 0.01, atol=0.002) and np.allclose(t.std(0), 0.02, rtol=0.05)
+    assert np.allclose(r.mean(0), 0.5, atol=0.1) and np.allclose(r.std(0), 1.0, rtol=0.05)
+    # Seeds give different, repeatable draws.
+    assert np.array_equal(steps, np.array(noisy_steps(gt, noise, seed=0)))
+    assert not np.array_equal(steps, np.array(noisy_steps(gt, noise, seed=1)))
+    # Noise accumulates: the chained trajectory drifts away from the ground truth.
+    assert ape_stats(chain(gt[0], list(steps)), gt).max > 0.5
+
+
+def test_noisy_odometry_experiment_end_to_end(room, tmp_path):
+    config = load_config(None, [*FAST, *NEAR, "experiment.noisy_odometry.seeds=2"])
+    ds = open_dataset(room, config.dataset)
+    result = noisy_odometry_experiment(ds, config, ["retrieval", "bow"], tmp_path / "exp", progress=False)
+    noisy = result.tables["noisy_odometry"]
+    assert list(noisy) == [INPUT_ROW, "retrieval", "bow"]
+    for row in noisy.values():
+        assert row["runs"] == 2 and 0 <= row["ape_min"] <= row["ape_mean"] <= row["ape_max"]
+    assert noisy[INPUT_ROW]["ape_mean"] > 0.005  # 2 cm / 1 deg per step does move the keyframes
+    assert "real_odometry" in result.tables
+    saved = json.loads((tmp_path / "exp" / "noisy_odometry.json").read_text())
+    assert saved["noisy_odometry"]["bow"]["ape_mean"] == pytest.approx(noisy["bow"]["ape_mean"])
+    assert (tmp_path / "exp" / "ape.png").is_file()
+    assert len(read_tum(tmp_path / "exp" / "noisy_odometry" / "input.tum")) == len(
+        read_tum(tmp_path / "exp" / "noisy_odometry" / "bow.tum"))
+    assert "APE mean" in (tmp_path / "exp" / "noisy_odometry.md").read_text()
+
+
+def test_noisy_odometry_needs_ground_truth(room, tmp_path):
+    import shutil
+
+    copy = tmp_path / "room"
+    shutil.copytree(room, copy)
+    (copy / "groundtruth.txt").unlink()
+    config = load_config(None, FAST)
+    with pytest.raises(SlamError, match="ground-truth"):
+        noisy_odometry_experiment(open_dataset(copy, config.dataset), config, ["bow"], tmp_path / "exp",
+                                  progress=False)
