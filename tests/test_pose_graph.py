@@ -187,6 +187,40 @@ def test_loops_fix_drift_and_wrong_loops_are_pruned(desk_keyframes: Trajectory):
     assert len(result.graph.edges) == len(odometry) + len(result.kept_loops)
 
 
+def test_a_moderately_wrong_loop_the_line_process_keeps_is_removed_by_the_residual_check(desk_keyframes):
+    """A loop off by 8 cm / 4 deg (the rendered room's wrong registrations were 8-13 cm / 5 deg off; in the
+    room the line process kept them) passes the line process; the post-optimisation residual check
+    removes it and keeps the correct ones."""
+    rng = np.random.default_rng(1)
+    truth = desk_keyframes.poses
+    n = len(truth)
+    odometry, chained = [], [truth[0]]
+    for k in range(n - 1):
+        T = perturb(relative(truth, k, k + 1), rng, 0.5, 0.01)
+        odometry.append(OdometryEdge(k, k + 1, T, information_from_points(rng, 3000)))
+        chained.append(chained[-1] @ T)
+    chained = np.array(chained)
+    centres = truth[:, :3, 3]
+    revisits = [(i, j) for i in range(n) for j in range(i + 30, n)
+                if np.linalg.norm(centres[i] - centres[j]) < 0.4
+                and Rotation.from_matrix(relative(truth, i, j)[:3, :3]).magnitude() < np.radians(25)]
+    chosen = [revisits[k] for k in sorted(rng.choice(len(revisits), 12, replace=False))]
+    loops = [LoopEdge(i, j, perturb(relative(truth, i, j), rng, 0.2, 0.003), information_from_points(rng, 1500))
+             for i, j in chosen]
+    bad = next(p for p in revisits if p not in chosen)
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec(np.radians([0.0, 0.0, 4.0])).as_matrix()
+    off[:3, 3] = [0.08, 0.0, 0.0]
+    loops.append(LoopEdge(*bad, relative(truth, *bad) @ off, information_from_points(rng, 1500)))
+
+    lenient = PoseGraphConfig(max_loop_residual_m=10.0, max_loop_residual_deg=180.0)
+    assert bad in optimise_keyframes(chained, odometry, loops, lenient).kept_loops  # the line process keeps it
+    result = optimise_keyframes(chained, odometry, loops, PoseGraphConfig())
+    assert bad in result.pruned_loops and bad not in result.kept_loops
+    assert len(set(result.kept_loops) & set(chosen)) >= 10
+    assert len(result.graph.edges) == len(odometry) + len(result.kept_loops)
+
+
 def test_segment_link_lets_loops_place_a_segment():
     """A tracking break with a badly predicted link: correct loops across it must win."""
     rng = np.random.default_rng(4)
