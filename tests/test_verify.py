@@ -72,3 +72,18 @@ def test_mutual_ratio_matching():
     pairs = match_descriptors(a, b, 0.8)
     assert set(map(tuple, pairs)) == {(k, k) for k in range(30)}
     assert len(match_descriptors(a[:1], b, 0.8)) == 0
+
+
+def test_a_pair_is_verified_once_and_charged_as_if_alone(keyframes):
+    verifier = Verifier(keyframes, VerifyConfig())
+    first = verifier.verify(LoopCandidate(0, 1, 0.9))
+    assert set(verifier.feature_seconds) == {0, 1} and (0, 1) in verifier.pair_seconds
+    # A second mode proposing the same pair gets the same edge (with its own score), at no cost...
+    again = verifier.verify(LoopCandidate(0, 1, 0.4))
+    assert isinstance(again, LoopEdge) and np.array_equal(again.T_ij, first.T_ij) and again.score == 0.4
+    # ...but is charged what the pair cost: its matching plus both keyframes' features, once each.
+    expected = verifier.pair_seconds[(0, 1)] + verifier.feature_seconds[0] + verifier.feature_seconds[1]
+    assert verifier.cost([(0, 1)]) == pytest.approx(expected)
+    verifier.verify(LoopCandidate(0, 3, 0.5))
+    assert verifier.cost([(0, 1), (0, 3)]) == pytest.approx(
+        expected + verifier.pair_seconds[(0, 3)] + verifier.feature_seconds[3])
