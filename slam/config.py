@@ -442,6 +442,12 @@ class NoisyOdometryConfig(_Closed):
     rotation_mean_deg: float = Field(0.0, description="mean of the rotation noise per step and axis (deg)")
     rotation_sigma_deg: float = Field(1.0, ge=0, description="its standard deviation (deg)")
     seeds: int = Field(5, ge=1, description="noise draws (seeds 0 .. seeds-1); the table averages over them")
+    information: Literal["noise", "depth"] = Field(
+        "noise",
+        description="information of the noisy odometry edges: 'noise' = the inverse of the injected "
+                    "covariance (the backend knows how noisy its odometry is), 'depth' = what the tracker "
+                    "would report from the depth images (it trusts the odometry as a real run does)",
+    )
 
 
 class ExperimentConfig(_Closed):

@@ -4,7 +4,9 @@ The front end is taken out of the comparison: keyframes are chosen on the ground
 their odometry is the ground-truth relative motion with Gaussian noise added per step
 (``experiment.noisy_odometry``: mean and sigma of translation and rotation, ``seeds`` draws), and
 each loop mode's *verified* loops (detected on the images, verified by ASIFT + PnP + ICP, so
-independent of the noise) are added before the same robust optimisation. The table gives the APE
+independent of the noise) are added before the same robust optimisation. The odometry edges
+carry the inverse of the injected covariance (``information: noise``, the default) or the
+information the tracker would give from the depth images (``depth``). The table gives the APE
 (absolute position error of the keyframes after SE(3) alignment) min / mean / max / RMSE per mode,
 averaged over the seeds, next to the noisy input's. A second table does the same with the
 dataset's real odometry (tracked keyframes), so the two settings can be compared.
@@ -105,6 +107,8 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
         gt = np.array([kf.pose for kf in keyframes])
         edges = _loops_per_mode(keyframes, modes, config, out_dir / "cache", progress)
         info = [_information(a, b, config) for a, b in zip(keyframes, keyframes[1:])]
+        if noise.information == "noise":
+            info = [noise_information(noise)] * len(info)
         rows: dict[str, list] = {INPUT_ROW: [], **{m: [] for m in modes}}
         kept: dict[str, list[int]] = {m: [] for m in modes}
         for seed in range(noise.seeds):
@@ -170,6 +174,14 @@ def _loops_per_mode(keyframes: list[Keyframe], modes: list[str], config: SlamCon
         log.info("%s: %d candidates, %d verified in %.1f s", mode, report["candidates"], len(edges[mode]),
                  time.perf_counter() - start)
     return edges
+
+
+def noise_information(noise: NoisyOdometryConfig) -> np.ndarray:
+    """Inverse covariance of the injected noise, Open3D order (rotation in rad, translation in m);
+    a zero sigma is floored at 1e-4 so the matrix stays finite."""
+    rot = max(np.radians(noise.rotation_sigma_deg), 1e-4)
+    trans = max(noise.translation_sigma, 1e-4)
+    return np.diag([1 / rot**2] * 3 + [1 / trans**2] * 3)
 
 
 def _information(a: Keyframe, b: Keyframe, config: SlamConfig) -> np.ndarray:

@@ -178,3 +178,35 @@ def test_noisy_odometry_needs_ground_truth(room, tmp_path):
     with pytest.raises(SlamError, match="ground-truth"):
         noisy_odometry_experiment(open_dataset(copy, config.dataset), config, ["bow"], tmp_path / "exp",
                                   progress=False)
+
+
+def test_an_interrupted_comparison_keeps_the_modes_it_finished(room, tmp_path, monkeypatch):
+    import slam.compare as compare
+
+    real = compare.close_loops_and_map
+    calls = []
+
+    def interrupt_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(compare, "close_loops_and_map", interrupt_second)
+    config = load_config(None, FAST)
+    with pytest.raises(KeyboardInterrupt):
+        compare_modes(open_dataset(room, config.dataset), config, ["none", "retrieval"], tmp_path / "cmp",
+                      progress=False, mesh=False)
+    saved = json.loads((tmp_path / "cmp" / "comparison.json").read_text())
+    assert list(saved) == ["none"] and saved["none"]["ate_rmse"] is not None
+    assert (tmp_path / "cmp" / "none" / "trajectory.tum").is_file()
+    assert not list((tmp_path / "cmp").glob(".*tmp*"))
+
+
+def test_experiment_cli_refuses_bad_noise_settings(room, tmp_path):
+    result = CliRunner().invoke(cli, ["experiment", "noisy-odometry", str(room), "-o", str(tmp_path / "x"),
+                                      "--seeds", "0"])
+    assert result.exit_code == 1 and "seeds" in result.output
+    result = CliRunner().invoke(cli, ["experiment", "noisy-odometry", str(room), "-o", str(tmp_path / "x"),
+                                      "--translation-sigma", "-1"])
+    assert result.exit_code == 1 and "translation_sigma" in result.output
