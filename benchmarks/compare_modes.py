@@ -33,6 +33,12 @@ def main() -> None:
     parser.add_argument("--mesh", action="store_true", help="also fuse each mode's mesh")
     parser.add_argument("--noisy", action="store_true", help="also run the noisy-odometry experiment")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--size", default="640x480",
+                        help="render size of synthetic scenes; 320x240 is tracked at full resolution "
+                             "(tracking.scale=1, keyframe_scale=1: the same images the default config "
+                             "tracks from 640x480), as `slam-app demo` does")
+    parser.add_argument("--no-real-odometry", action="store_true",
+                        help="noisy-odometry experiment without the table on the tracked odometry")
     args = parser.parse_args()
 
     from slam.compare import compare_modes, parse_modes
@@ -42,11 +48,14 @@ def main() -> None:
 
     print(machine_line(), flush=True)
     modes = parse_modes(args.modes)
-    config = load_config(None, args.overrides)
+    width, height = (int(v) for v in args.size.split("x"))
     rows, noisy_rows, checks = [], [], []
     for spec in args.datasets:
+        config = load_config(None, args.overrides)
         if parse_synthetic(spec):
-            folder = render_synthetic(spec, args.out / "data")
+            folder = render_synthetic(spec, args.out / "data", width, height)
+            if width <= 320:
+                config = load_config(None, ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", *args.overrides])
         else:
             folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
         name = spec.replace(":", "_")
@@ -61,7 +70,8 @@ def main() -> None:
         checks += _ate_checks(spec, comparison.rows)
         if args.noisy:
             result = noisy_odometry_experiment(dataset, config, [m for m in modes if m != "none"],
-                                               args.out / f"{name}-noisy", progress=False)
+                                               args.out / f"{name}-noisy", progress=False,
+                                               real_odometry=not args.no_real_odometry)
             for table, entries in result.tables.items():
                 for mode, e in entries.items():
                     noisy_rows.append([spec, table, mode, e["ape_min"], e["ape_mean"], e["ape_max"],

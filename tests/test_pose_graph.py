@@ -141,26 +141,34 @@ def desk_keyframes(data_dir: Path) -> Trajectory:
     return Trajectory(gt.timestamps[idx], gt.poses[idx])
 
 
+def drifting_odometry(truth: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_m: float):
+    """Odometry edges = true relative motion + per-step noise, and the poses they chain to."""
+    odometry, chained = [], [truth[0]]
+    for k in range(len(truth) - 1):
+        T = perturb(relative(truth, k, k + 1), rng, rot_deg, trans_m)
+        odometry.append(OdometryEdge(k, k + 1, T, information_from_points(rng, 3000)))
+        chained.append(chained[-1] @ T)
+    return odometry, np.array(chained)
+
+
+def revisit_pairs(truth: np.ndarray) -> list[tuple[int, int]]:
+    """Keyframe pairs > 30 keyframes apart, within 0.4 m and 25 degrees of each other."""
+    centres, n = truth[:, :3, 3], len(truth)
+    return [(i, j) for i in range(n) for j in range(i + 30, n)
+            if np.linalg.norm(centres[i] - centres[j]) < 0.4
+            and Rotation.from_matrix(relative(truth, i, j)[:3, :3]).magnitude() < np.radians(25)]
+
+
 def test_loops_fix_drift_and_wrong_loops_are_pruned(desk_keyframes: Trajectory):
     rng = np.random.default_rng(0)
     truth = desk_keyframes.poses
-    n = len(truth)
     # Odometry: true relative motion + 1 deg / 2 cm noise per keyframe step, so the chain drifts.
-    odometry, chained = [], [truth[0]]
-    for k in range(n - 1):
-        T = perturb(relative(truth, k, k + 1), rng, 1.0, 0.02)
-        odometry.append(OdometryEdge(k, k + 1, T, information_from_points(rng, 3000)))
-        chained.append(chained[-1] @ T)
-    chained = np.array(chained)
+    odometry, chained = drifting_odometry(truth, rng, 1.0, 0.02)
 
-    # Correct loops between revisits (> 30 keyframes apart, within 0.4 m and 25 deg), measured
-    # with 0.3 deg / 5 mm noise; wrong loops claim that distant keyframes (3-4 m apart) coincide.
+    # Correct loops between revisits, measured with 0.3 deg / 5 mm noise; wrong loops claim
+    # that distant keyframes (3-4 m apart) coincide.
     centres = truth[:, :3, 3]
-    revisits = [
-        (i, j) for i in range(n) for j in range(i + 30, n)
-        if np.linalg.norm(centres[i] - centres[j]) < 0.4
-        and Rotation.from_matrix(relative(truth, i, j)[:3, :3]).magnitude() < np.radians(25)
-    ]
+    revisits = revisit_pairs(truth)
     assert len(revisits) > 20
     chosen = [revisits[k] for k in sorted(rng.choice(len(revisits), 15, replace=False))]
     loops = [LoopEdge(i, j, perturb(relative(truth, i, j), rng, 0.3, 0.005), information_from_points(rng, 1500))
@@ -188,22 +196,13 @@ def test_loops_fix_drift_and_wrong_loops_are_pruned(desk_keyframes: Trajectory):
 
 
 def test_a_moderately_wrong_loop_the_line_process_keeps_is_removed_by_the_residual_check(desk_keyframes):
-    """A loop off by 8 cm / 4 deg (the rendered room's wrong registrations were 8-13 cm / 5 deg off; in the
-    room the line process kept them) passes the line process; the post-optimisation residual check
-    removes it and keeps the correct ones."""
+    """A loop off by 8 cm / 4 deg passes the line process (as the rendered room's two wrong
+    registrations, 8-13 cm / 5 deg off, did); the post-optimisation residual check removes it
+    and keeps the correct ones."""
     rng = np.random.default_rng(1)
     truth = desk_keyframes.poses
-    n = len(truth)
-    odometry, chained = [], [truth[0]]
-    for k in range(n - 1):
-        T = perturb(relative(truth, k, k + 1), rng, 0.5, 0.01)
-        odometry.append(OdometryEdge(k, k + 1, T, information_from_points(rng, 3000)))
-        chained.append(chained[-1] @ T)
-    chained = np.array(chained)
-    centres = truth[:, :3, 3]
-    revisits = [(i, j) for i in range(n) for j in range(i + 30, n)
-                if np.linalg.norm(centres[i] - centres[j]) < 0.4
-                and Rotation.from_matrix(relative(truth, i, j)[:3, :3]).magnitude() < np.radians(25)]
+    odometry, chained = drifting_odometry(truth, rng, 0.5, 0.01)
+    revisits = revisit_pairs(truth)
     chosen = [revisits[k] for k in sorted(rng.choice(len(revisits), 12, replace=False))]
     loops = [LoopEdge(i, j, perturb(relative(truth, i, j), rng, 0.2, 0.003), information_from_points(rng, 1500))
              for i, j in chosen]
