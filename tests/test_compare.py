@@ -210,3 +210,21 @@ def test_experiment_cli_refuses_bad_noise_settings(room, tmp_path):
     result = CliRunner().invoke(cli, ["experiment", "noisy-odometry", str(room), "-o", str(tmp_path / "x"),
                                       "--translation-sigma", "-1"])
     assert result.exit_code == 1 and "translation_sigma" in result.output
+
+
+def test_compare_without_ground_truth_reports_what_it_can(room, tmp_path):
+    import shutil
+
+    copy = tmp_path / "room"
+    shutil.copytree(room, copy)
+    (copy / "groundtruth.txt").unlink()
+    config = load_config(None, [*FAST, *NEAR])
+    result = compare_modes(open_dataset(copy, config.dataset), config, ["none", "retrieval"], tmp_path / "cmp",
+                           progress=False, mesh=False)
+    row = result.rows["retrieval"]
+    assert row["ate_rmse"] is None and row["candidates"] >= 1
+    assert row["verified_false"] is None if row["verified"] else row["verified_false"] == 0
+    assert not (tmp_path / "cmp" / "pr_curves.png").exists()  # nothing to score candidates against
+    page = (tmp_path / "cmp" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 1 and "no ground truth" in page
+    assert "| retrieval |" in (tmp_path / "cmp" / "comparison.md").read_text()
