@@ -412,6 +412,17 @@ class VerifyConfig(_Closed):
         40, ge=0, description="verify at most this many candidates, best scores first (ASIFT costs ~1 s "
                               "per new keyframe); the rest are listed in loops.csv as not verified"
     )
+    suppression_radius: int = Field(
+        0, ge=0,
+        description="while choosing the max_candidates to verify, skip a candidate whose two keyframes "
+                    "are both within this many keyframes of an already chosen pair (0 = best by score)",
+    )
+    order: Literal["score", "per_link"] = Field(
+        "score",
+        description="which candidates use the max_candidates budget: the best by score, or (per_link) "
+                    "the best pair of every hierarchical sequence-graph link first, then the second of "
+                    "each, ... (other modes have no links: score order)",
+    )
     feature: Literal["asift", "rootsift", "sift"] = Field("asift", description="local features matched")
     feature_scale: float = Field(1.0, gt=0, le=1, description="detect on the keyframe image scaled by this")
     max_features: int = Field(4000, ge=0, description="strongest features kept per keyframe (0: all)")

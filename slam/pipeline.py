@@ -203,7 +203,8 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     report["candidates"] = len(detection.candidates)
     report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology
-    chosen = detection.candidates[: config.verify.max_candidates]
+    chosen = select_for_verification(detection.candidates, config.verify.max_candidates,
+                                     config.verify.suppression_radius, config.verify.order)
     injected = _false_candidates(keyframes, chosen, config)
     chosen = chosen + injected
     report["injected"] = len(injected)
@@ -218,8 +219,11 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
             gate = result.reason.split(":")[0]
             rejections[gate] = rejections.get(gate, 0) + 1
             report["rows"].append((candidate, "rejected", result.reason))
-    for candidate in detection.candidates[len(chosen) - len(injected):]:
-        report["rows"].append((candidate, "not verified", f"beyond verify.max_candidates={config.verify.max_candidates}"))
+    tried = {(c.i, c.j) for c in chosen}
+    for candidate in detection.candidates:
+        if (candidate.i, candidate.j) not in tried:
+            report["rows"].append((candidate, "not verified",
+                                   f"beyond verify.max_candidates={config.verify.max_candidates}"))
     report["verified"] = len(edges)
     report["rejections"] = rejections
     timings["verification"] = verifier.cost([(c.i, c.j) for c in chosen])
@@ -266,6 +270,35 @@ def _judge_edges(edges: list[LoopEdge], kept: list[tuple[int, int]],
         "accepted_false": len(false & kept_set),
         "judged": len(errors),
     }
+
+
+def select_for_verification(candidates: list, budget: int, radius: int, order: str = "score") -> list:
+    """The candidates to verify: best score first, skipping (while the budget lasts) any whose
+    two keyframes are both within ``radius`` keyframes of an already chosen pair — a near
+    duplicate of a loop already being verified — so the budget covers more distinct places;
+    skipped ones fill what is left of the budget. radius 0 = the best ``budget`` by score.
+
+    order "per_link": candidates that name their sequence-graph link (``why["sequences"]``, the
+    hierarchical mode) are taken round-robin over links — the best pair of every link (links
+    by their best score), then the second best of every link, ... — so the budget spreads over
+    the places the topology linked; candidates without a link are each their own group."""
+    if order == "per_link":
+        groups: dict = {}
+        for k, c in enumerate(candidates):
+            groups.setdefault(c.why.get("sequences", ("single", k)) if c.why else ("single", k), []).append(c)
+        lists = list(groups.values())  # in order of each group's best candidate (input is best first)
+        candidates = [g[r] for r in range(max((len(g) for g in lists), default=0)) for g in lists if r < len(g)]
+    if radius <= 0:
+        return list(candidates[:budget])
+    chosen, skipped = [], []
+    for c in candidates:
+        if len(chosen) >= budget:
+            break
+        if any(abs(c.i - p.i) <= radius and abs(c.j - p.j) <= radius for p in chosen):
+            skipped.append(c)
+        else:
+            chosen.append(c)
+    return chosen + skipped[: max(budget - len(chosen), 0)]
 
 
 def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:

@@ -228,3 +228,36 @@ def test_compare_without_ground_truth_reports_what_it_can(room, tmp_path):
     page = (tmp_path / "cmp" / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 1 and "no ground truth" in page
     assert "| retrieval |" in (tmp_path / "cmp" / "comparison.md").read_text()
+
+
+def test_verification_budget_skips_near_duplicates_first():
+    from slam.pipeline import select_for_verification
+    from slam.types import LoopCandidate
+
+    # Scores fall along the list; (0, 50), (1, 51), (2, 50) are one place seen three times.
+    pairs = [(0, 50), (1, 51), (2, 50), (10, 80), (30, 90), (11, 81)]
+    candidates = [LoopCandidate(i, j, 1.0 - 0.1 * k) for k, (i, j) in enumerate(pairs)]
+    best = select_for_verification(candidates, 3, 0)
+    assert [(c.i, c.j) for c in best] == pairs[:3]
+    spread = select_for_verification(candidates, 3, 2)
+    assert [(c.i, c.j) for c in spread] == [(0, 50), (10, 80), (30, 90)]
+    # When distinct places run out, the skipped near-duplicates fill the budget, best first.
+    filled = select_for_verification(candidates, 5, 2)
+    assert [(c.i, c.j) for c in filled] == [(0, 50), (10, 80), (30, 90), (1, 51), (2, 50)]
+    assert len(select_for_verification(candidates, 10, 2)) == len(candidates)
+
+
+def test_per_link_order_spreads_the_budget_over_sequence_links():
+    from slam.pipeline import select_for_verification
+    from slam.types import LoopCandidate
+
+    link = {"a": (0, 5), "b": (1, 6), "c": (2, 7)}
+    spec = [("a", 0.9), ("a", 0.8), ("a", 0.7), ("b", 0.6), ("c", 0.5), ("b", 0.4)]
+    candidates = [LoopCandidate(k, 100 + k, score, {"mode": "hierarchical", "sequences": link[name]})
+                  for k, (name, score) in enumerate(spec)]
+    chosen = select_for_verification(candidates, 4, 0, "per_link")
+    # best of a, best of b, best of c, then the second of a
+    assert [c.score for c in chosen] == [0.9, 0.6, 0.5, 0.8]
+    # Candidates without a link (other modes) keep the score order.
+    plain = [LoopCandidate(k, 100 + k, 1.0 - 0.1 * k) for k in range(5)]
+    assert select_for_verification(plain, 3, 0, "per_link") == plain[:3]
