@@ -104,7 +104,7 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: BowLoopConfi
         notes.append(f"{len(keyframes)} keyframe(s): nothing to match")
         return DetectorOutput(candidates=[], notes=notes)
     table = keyframe_table(keyframes, descriptors, notes)
-    order = table.time_order[table.valid[table.time_order]]
+    order = table.valid_time_order
     matrix = bow_matrix(descriptors, order)
     matrix_csc = matrix.tocsc()
     norms = np.asarray(abs(matrix).sum(axis=1)).reshape(-1)

@@ -53,6 +53,12 @@ class KeyframeTable:
         """Row indices sorted by time (timestamp, then id)."""
         return np.argsort(self.rank, kind="stable")
 
+    @property
+    def valid_time_order(self) -> np.ndarray:
+        """The valid rows (finite global descriptor) in time order."""
+        order = self.time_order
+        return order[self.valid[order]]
+
 
 def keyframe_table(keyframes: Sequence[Keyframe], descriptors: Any, notes: list[str]) -> KeyframeTable:
     """Check that keyframes and descriptors agree and turn them into a :class:`KeyframeTable`.

@@ -37,7 +37,7 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: RetrievalCon
         notes.append(f"{len(keyframes)} keyframe(s): nothing to match")
         return DetectorOutput(candidates=[], notes=notes)
     table = keyframe_table(keyframes, descriptors, notes)
-    order = table.time_order[table.valid[table.time_order]]
+    order = table.valid_time_order
     g = table.global_descriptors[order]
     t = table.timestamps[order]
     # Earlier keyframes usable by query q: time-sorted rows [0, limit[q]).
