@@ -131,7 +131,7 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         files.update(_plots(out_dir, dataset, tracking, runs, metrics, gt))
         files["table"] = atomic_write_text(out_dir / "comparison.md", _markdown(dataset, tracking, rows, table, gt,
                                                                                _limits(config)))
-        files["report"] = write_report(out_dir, dataset, tracking, rows, table, files, gt, _limits(config))
+        files["report"] = write_report(out_dir, dataset, tracking, rows, files, gt, _limits(config))
         return Comparison(out_dir, rows, table, files, runs)
     finally:
         logging.getLogger("slam").removeHandler(handler)
@@ -201,25 +201,28 @@ def _fmt(value, digits: int = 4) -> str:
     return str(value)
 
 
-COLUMNS = (
-    ("mode", None), ("ATE RMSE (m)", "ate_rmse"), ("ATE mean (m)", "ate_mean"), ("ATE max (m)", "ate_max"),
-    ("candidates", "candidates"), ("verified", "verified"), ("true", "verified_true"),
-    ("false", "verified_false"), ("kept", "accepted"), ("false kept", "accepted_false"),
-    ("loop P", "loop_precision"), ("loop R", "loop_recall"), ("cand. AP", "candidate_average_precision"),
-    ("time (s)", "time_s"),
+COLUMNS = (  # (header, comparison.json key, decimals)
+    ("ATE RMSE (m)", "ate_rmse", 4), ("ATE mean (m)", "ate_mean", 4), ("ATE max (m)", "ate_max", 4),
+    ("candidates", "candidates", 0), ("verified", "verified", 0), ("true", "verified_true", 0),
+    ("false", "verified_false", 0), ("kept", "accepted", 0), ("false kept", "accepted_false", 0),
+    ("loop P", "loop_precision", 2), ("loop R", "loop_recall", 2), ("cand. AP", "candidate_average_precision", 2),
+    ("time (s)", "time_s", 2),
 )
+
+
+def table_cells(rows: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
+    """Header and text cells of the comparison table, one row per mode (shared by the Markdown
+    table and report.html)."""
+    header = ["mode"] + [name for name, _, _ in COLUMNS]
+    body = [[mode] + [_fmt(row.get(key), digits) for _, key, digits in COLUMNS] for mode, row in rows.items()]
+    return header, body
 
 
 def format_comparison(rows: dict[str, dict]) -> str:
     """The comparison as a Markdown table, one row per mode."""
-    header = [name for name, _ in COLUMNS]
+    header, body = table_cells(rows)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for mode, row in rows.items():
-        cells = [mode]
-        for name, key in COLUMNS[1:]:
-            digits = 2 if key in ("time_s", "loop_precision", "loop_recall", "candidate_average_precision") else 4
-            cells.append(_fmt(row.get(key), digits))
-        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["| " + " | ".join(cells) + " |" for cells in body]
     return "\n".join(lines) + "\n"
 
 
@@ -305,17 +308,11 @@ def plot_trajectories(path: Path, dataset: RGBDDataset, tracking, runs: dict[str
     return _save(fig, path)
 
 
-def write_report(out_dir: Path, dataset: RGBDDataset, tracking, rows: dict, table: str,
-                 files: dict[str, Path], gt, limits: str) -> Path:
+def write_report(out_dir: Path, dataset: RGBDDataset, tracking, rows: dict, files: dict[str, Path], gt,
+                 limits: str) -> Path:
     """report.html: the table and every picture (embedded, so the page is one offline file)."""
-    header = [name for name, _ in COLUMNS]
-    body_rows = []
-    for mode, row in rows.items():
-        cells = [html.escape(mode)]
-        for _, key in COLUMNS[1:]:
-            digits = 2 if key in ("time_s", "loop_precision", "loop_recall", "candidate_average_precision") else 4
-            cells.append(html.escape(_fmt(row.get(key), digits)))
-        body_rows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    header, body = table_cells(rows)
+    body_rows = ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>" for cells in body]
     pictures = []
     for key, title in (("trajectories", "Trajectories and kept loop edges"), ("pr", "Loop candidates: precision-recall"),
                        ("angles", "True loops found by view angle")):

@@ -86,7 +86,7 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
                               progress: bool = True, real_odometry: bool = True) -> ExperimentResult:
     """Run the experiment on ``dataset`` (it needs ground truth); write and return the tables."""
     from slam.loop_study import keyframes_from_poses
-    from slam.pipeline import attach_run_log, prepare, track
+    from slam.pipeline import attach_run_log, odometry_edges, prepare, track
 
     modes = [m for m in parse_modes(",".join(modes)) if m != "none"]
     if dataset.ground_truth is None or dataset.has_ground_truth.sum() < 3:
@@ -135,7 +135,7 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
             if len(usable) >= 3:
                 tracked = np.array([kf.pose for kf in tracking.keyframes])
                 gt_tracked = np.array([dataset.frame_poses[kf.frame_index] for kf in tracking.keyframes])
-                odometry = [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
+                odometry = odometry_edges(tracking)
                 tracked_edges = _loops_per_mode(tracking.keyframes, modes, config, out_dir / "cache-tracked", progress)
                 real_rows: dict[str, list] = {TRACKED_ROW: [ape_stats(tracked[usable], gt_tracked[usable])]}
                 real_kept = {}

@@ -128,7 +128,8 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     files: dict[str, Path] = {}
     loops, loop_report = find_loops(tracking.keyframes, descriptors, verifier, config, progress, timings)
     errors = _edge_errors(loops, tracking, dataset)
-    graph_result = _optimise(tracking, loops, config, timings)
+    odometry = odometry_edges(tracking)
+    graph_result = _optimise(tracking, odometry, loops, config, timings)
     loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
     false_loops = false_edges(errors, config)
     loop_report.update(_judge_edges(loops, graph_result.kept_loops, errors, false_loops))
@@ -137,7 +138,7 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
         tracking.frame_poses, tracking.frame_keyframe, _keyframe_poses(tracking), graph_result.poses
     )
     files.update(_write_trajectories(out_dir, tracking, frame_poses, graph_result.poses))
-    files.update(_write_pose_graph(out_dir, tracking, loops, graph_result))
+    files.update(_write_pose_graph(out_dir, odometry, loops, graph_result))
     if mesh:
         files["mesh"] = _fuse(dataset, frame_poses, tracking, config, out_dir, progress, timings)
 
@@ -193,7 +194,6 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
 
     report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
     if config.loops.mode == "none" or descriptors is None or len(keyframes) < 3:
-        timings.pop("description", None)
         return [], report
     from slam.frontend.loops import detect_loops
 
@@ -285,7 +285,7 @@ def select_for_verification(candidates: list, budget: int, radius: int, order: s
     if order == "per_link":
         groups: dict = {}
         for k, c in enumerate(candidates):
-            groups.setdefault(c.why.get("sequences", ("single", k)) if c.why else ("single", k), []).append(c)
+            groups.setdefault((c.why or {}).get("sequences", ("single", k)), []).append(c)
         lists = list(groups.values())  # in order of each group's best candidate (input is best first)
         candidates = [g[r] for r in range(max((len(g) for g in lists), default=0)) for g in lists if r < len(g)]
     if radius <= 0:
@@ -347,10 +347,10 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
     return files
 
 
-def _optimise(tracking: TrackingOutput, loops: list[LoopEdge], config: SlamConfig, timings: dict) -> PoseGraphResult:
+def _optimise(tracking: TrackingOutput, odometry: list[OdometryEdge], loops: list[LoopEdge], config: SlamConfig,
+              timings: dict) -> PoseGraphResult:
     start = time.perf_counter()
-    edges = _odometry_edges(tracking)
-    graph = build_pose_graph(_keyframe_poses(tracking), edges, loops, config.pose_graph)
+    graph = build_pose_graph(_keyframe_poses(tracking), odometry, loops, config.pose_graph)
     result = optimise_pose_graph(graph, config.pose_graph)
     timings["optimisation"] = time.perf_counter() - start
     return result
@@ -376,7 +376,8 @@ def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutpu
 
 
 # -- outputs ------------------------------------------------------------------------------------
-def _odometry_edges(tracking: TrackingOutput) -> list[OdometryEdge]:
+def odometry_edges(tracking: TrackingOutput) -> list[OdometryEdge]:
+    """The tracker's keyframe links as pose-graph odometry edges."""
     return [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
 
 
@@ -392,13 +393,12 @@ def _write_trajectories(out_dir: Path, tracking: TrackingOutput, frame_poses: np
     return {"trajectory": out_dir / "trajectory.tum", "keyframes": out_dir / "keyframes.tum"}
 
 
-def _write_pose_graph(out_dir: Path, tracking: TrackingOutput, loops: list[LoopEdge],
+def _write_pose_graph(out_dir: Path, odometry: list[OdometryEdge], loops: list[LoopEdge],
                       result: PoseGraphResult) -> dict[str, Path]:
     """The optimised graph (pruned loops removed) in Open3D's JSON and in g2o."""
-    edges = _odometry_edges(tracking)
     kept = set(result.kept_loops)
     write_pose_graph_json(result.graph, out_dir / "pose_graph.json")
-    write_g2o(result.poses, edges, [e for e in loops if (e.i, e.j) in kept], out_dir / "pose_graph.g2o")
+    write_g2o(result.poses, odometry, [e for e in loops if (e.i, e.j) in kept], out_dir / "pose_graph.g2o")
     return {"pose_graph": out_dir / "pose_graph.json", "pose_graph_g2o": out_dir / "pose_graph.g2o"}
 
 

@@ -98,8 +98,9 @@ def test_verification_is_shared_and_charged_per_mode(comparison):
     # Both modes verified their own candidates and were charged for them (not zero because the
     # other mode happened to fill the caches first).
     for mode in ("retrieval", "bow"):
-        if data[mode]["verified"] + sum(data[mode]["rejections"].values()):
-            assert data[mode]["stage_s"]["verification"] > 0.05
+        tried = data[mode]["verified"] + sum(data[mode]["rejections"].values())
+        assert tried >= 1, mode  # with NEAR both modes have candidates to verify
+        assert data[mode]["stage_s"]["verification"] > 0.05
 
 
 def test_parse_modes_refuses_bad_lists():
