@@ -45,6 +45,7 @@ def main() -> None:
     from slam.config import load_config
     from slam.experiment import INPUT_ROW, noisy_odometry_experiment
     from slam.io import open_dataset
+    from slam.synth import SMALL_RENDER_OVERRIDES
 
     print(machine_line(), flush=True)
     modes = parse_modes(args.modes)
@@ -55,7 +56,7 @@ def main() -> None:
         if parse_synthetic(spec):
             folder = render_synthetic(spec, args.out / "data", width, height)
             if width <= 320:
-                config = load_config(None, ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", *args.overrides])
+                config = load_config(None, [*SMALL_RENDER_OVERRIDES, *args.overrides])
         else:
             folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
         name = spec.replace(":", "_")

@@ -313,9 +313,6 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
     )
 
 
-DEMO_SETTINGS = ("tracking.scale=1.0", "tracking.keyframe_scale=1.0")
-
-
 @cli.command("demo")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/demo"), show_default=True)
 @click.option("--scene", default="room", show_default=True)
@@ -330,15 +327,14 @@ def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, 
     from slam.compare import compare_modes, parse_modes
     from slam.eval.evaluate import evaluate_run, format_evaluation
     from slam.io import open_dataset
-    from slam.synth import render_dataset
+    from slam.synth import SMALL_RENDER_OVERRIDES, render_dataset
 
     names = parse_modes(modes)
     data_dir = out_dir / f"synth_{scene}"
     rendered = render_dataset(data_dir, scene=scene, seed=0, width=320, height=240, n_frames=n_frames or None,
                               progress=not no_progress, overwrite=True)
     click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
-    # Rendered at 320x240, so tracking runs at full resolution (what 640x480 at scale 0.5 gives).
-    config = load_config(None, [*DEMO_SETTINGS, f"dataset.stride={stride}"])
+    config = load_config(None, [*SMALL_RENDER_OVERRIDES, f"dataset.stride={stride}"])
     comparison = compare_modes(open_dataset(data_dir, config.dataset), config, names, out_dir / "compare",
                                progress=not no_progress)
     click.echo(comparison.table, nl=False)

@@ -106,9 +106,10 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
             raise SlamError(f"only {len(keyframes)} keyframes on the ground-truth poses: too few for the experiment")
         gt = np.array([kf.pose for kf in keyframes])
         edges = _loops_per_mode(keyframes, modes, config, out_dir / "cache", progress)
-        info = [_information(a, b, config) for a, b in zip(keyframes, keyframes[1:])]
         if noise.information == "noise":
-            info = [noise_information(noise)] * len(info)
+            info = [noise_information(noise)] * (len(keyframes) - 1)
+        else:
+            info = [_information(a, b, config) for a, b in zip(keyframes, keyframes[1:])]
         rows: dict[str, list] = {INPUT_ROW: [], **{m: [] for m in modes}}
         kept: dict[str, list[int]] = {m: [] for m in modes}
         for seed in range(noise.seeds):

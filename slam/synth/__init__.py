@@ -18,8 +18,14 @@ from slam.synth.render import (
 )
 from slam.synth.scenes import SCENES, Scene, build_scene
 
+# Config overrides for data rendered at 320x240: track and keep keyframes at full resolution,
+# i.e. the same images the default config tracks from 640x480 (used by `slam-app demo` and
+# benchmarks/compare_modes.py).
+SMALL_RENDER_OVERRIDES = ("tracking.scale=1.0", "tracking.keyframe_scale=1.0")
+
 __all__ = [
     "SCENES",
+    "SMALL_RENDER_OVERRIDES",
     "KinectNoise",
     "RenderedView",
     "Renderer",
