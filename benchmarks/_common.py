@@ -20,28 +20,42 @@ def data_dir() -> Path:
     return Path(os.environ.get("SLAM_APP_DATA", REPO_ROOT.parent / "shared" / "data"))
 
 
-def parse_synthetic(spec: str) -> tuple[str, int] | None:
-    """``synth:SCENE[:FRAMES]`` -> (scene, frames); None for anything else (a folder path)."""
+def parse_synthetic(spec: str) -> tuple[str, int, str] | None:
+    """``synth:SCENE[:FRAMES[:SENSOR]]`` -> (scene, frames, sensor preset); None for anything else
+    (a folder path). FRAMES defaults to 300 (also when left empty, ``synth:office::kinect-registered``),
+    SENSOR to ``ideal`` (the presets are ``slam.synth.SENSORS``)."""
     if not spec.startswith("synth:"):
         return None
     parts = spec.split(":")
-    if len(parts) not in (2, 3) or not parts[1]:
-        raise SystemExit(f"bad synthetic dataset {spec!r}: use synth:SCENE or synth:SCENE:FRAMES")
-    return parts[1], int(parts[2]) if len(parts) == 3 else 300
+    if len(parts) not in (2, 3, 4) or not parts[1]:
+        raise SystemExit(f"bad synthetic dataset {spec!r}: use synth:SCENE, synth:SCENE:FRAMES or "
+                         f"synth:SCENE:FRAMES:SENSOR")
+    frames = int(parts[2]) if len(parts) >= 3 and parts[2] else 300
+    sensor = parts[3] if len(parts) == 4 else "ideal"
+    if sensor != "ideal":
+        from slam.synth import SENSORS  # only then: importing the renderer is slow
+
+        if sensor not in SENSORS:
+            raise SystemExit(f"bad synthetic dataset {spec!r}: unknown sensor {sensor!r}; "
+                             f"choose one of: {', '.join(SENSORS)}")
+    return parts[1], frames, sensor
 
 
 def render_synthetic(spec: str, folder: Path, width: int = 640, height: int = 480, seed: int = 0) -> Path:
-    """Render ``synth:SCENE[:FRAMES]`` into ``folder/SCENE_FRAMES`` (TUM layout) unless a
-    complete render is already there; returns the dataset folder."""
+    """Render ``synth:SCENE[:FRAMES[:SENSOR]]`` into
+    ``folder/SCENE_FRAMES_WxH_seedS[_SENSOR]`` (TUM layout) unless a complete render is already
+    there; returns the dataset folder. The ideal sensor keeps the name without a suffix, so
+    renders made before sensors existed (identical data) are reused."""
     from slam.synth import render_dataset
 
-    scene, frames = parse_synthetic(spec)
-    out = folder / f"{scene}_{frames}_{width}x{height}_seed{seed}"
+    scene, frames, sensor = parse_synthetic(spec)
+    suffix = "" if sensor == "ideal" else f"_{sensor}"
+    out = folder / f"{scene}_{frames}_{width}x{height}_seed{seed}{suffix}"
     if (out / "synth.json").is_file():
         return out
     start = time.perf_counter()
     result = render_dataset(out, scene, seed=seed, width=width, height=height, n_frames=frames,
-                            progress=False, overwrite=True)
+                            progress=False, overwrite=True, sensor=sensor)
     print(f"# rendered {spec} -> {out} ({result.n_frames} frames, {time.perf_counter() - start:.1f} s)",
           flush=True)
     return out

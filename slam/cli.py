@@ -292,6 +292,19 @@ def evaluate_cmd(run_dir: Path, gt_path: Path | None) -> None:
     click.echo("plots        " + ", ".join(str(p) for p in result.plots))
 
 
+def _check_sensor(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """--sensor: a preset of slam.synth.SENSORS (imported only now: the renderer is slow to import)."""
+    from slam.synth import SENSORS
+
+    if value not in SENSORS:
+        raise click.BadParameter(f"unknown sensor {value!r}; choose one of: {', '.join(SENSORS)}")
+    return value
+
+
+_SENSOR_HELP = ("sensor defects preset: ideal (one perfect camera), kinect-registered, kinect-unregistered, "
+                "kinect-registered-rs (see slam.synth.sensor)")
+
+
 @cli.command("synth")
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--scene", default="room", show_default=True, help="scene name (see --list)")
@@ -300,15 +313,17 @@ def evaluate_cmd(run_dir: Path, gt_path: Path | None) -> None:
 @click.option("--width", type=int, default=640, show_default=True)
 @click.option("--height", type=int, default=480, show_default=True)
 @click.option("--format", "layout", default="tum", show_default=True, help="layout to write: tum, icl_nuim, seven_scenes, redwood, generic")
+@click.option("--sensor", default="ideal", show_default=True, callback=_check_sensor, help=_SENSOR_HELP)
 @_handle_errors
-def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width: int, height: int, layout: str) -> None:
+def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width: int, height: int, layout: str,
+              sensor: str) -> None:
     """Render a synthetic RGB-D sequence with ground truth and loops into OUT_DIR."""
     from slam.synth import render_dataset
 
     result = render_dataset(out_dir, scene=scene, seed=seed, width=width, height=height,
-                            n_frames=n_frames, layout=layout, progress=True)
+                            n_frames=n_frames, layout=layout, progress=True, sensor=sensor)
     click.echo(
-        f"rendered {result.n_frames} frames of scene {scene!r} (seed {seed}) at {width}x{height} "
+        f"rendered {result.n_frames} frames of scene {scene!r} (seed {seed}, sensor {sensor}) at {width}x{height} "
         f"in {result.seconds:.1f} s ({result.frames_per_second:.1f} frames/s) -> {result.out_dir}"
     )
 
@@ -319,9 +334,10 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
 @click.option("--frames", "n_frames", type=int, default=0, show_default=True, help="frames to render (0: the whole walk)")
 @click.option("--stride", type=int, default=3, show_default=True, help="process every n-th rendered frame")
 @click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True, help="loop modes compared")
+@click.option("--sensor", default="ideal", show_default=True, callback=_check_sensor, help=_SENSOR_HELP)
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @_handle_errors
-def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, no_progress: bool) -> None:
+def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, sensor: str, no_progress: bool) -> None:
     """Render the built-in synthetic scene (320x240), run the SLAM with every loop mode on it
     and compare them: table, meshes, trajectories and report.html."""
     from slam.compare import compare_modes, parse_modes
@@ -330,9 +346,9 @@ def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, 
     from slam.synth import SMALL_RENDER_OVERRIDES, render_dataset
 
     names = parse_modes(modes)
-    data_dir = out_dir / f"synth_{scene}"
+    data_dir = out_dir / (f"synth_{scene}" if sensor == "ideal" else f"synth_{scene}_{sensor}")
     rendered = render_dataset(data_dir, scene=scene, seed=0, width=320, height=240, n_frames=n_frames or None,
-                              progress=not no_progress, overwrite=True)
+                              progress=not no_progress, overwrite=True, sensor=sensor)
     click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
     config = load_config(None, [*SMALL_RENDER_OVERRIDES, f"dataset.stride={stride}"])
     comparison = compare_modes(open_dataset(data_dir, config.dataset), config, names, out_dir / "compare",

@@ -1,18 +1,27 @@
 """The synthetic scenes: determinism, geometric truth of depth, consistency of poses and depth,
-honest revisits (same and opposite direction, with real view overlap), texture richness."""
+honest revisits (same and opposite direction, with real view overlap), texture richness, and the
+sensor presets (misregistration, time offset, depth bias, rolling shutter)."""
 
 import json
+from dataclasses import asdict, replace
 
 import cv2
 import numpy as np
 import open3d as o3d
 import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
 
+from slam.cli import cli
 from slam.errors import SlamError
 from slam.eval.overlap import view_angle_deg, view_overlap
-from slam.synth import SCENES, KinectNoise, Renderer, Scene, build_scene, camera_intrinsics, frame_rng, render_dataset
+from slam.io.writers import depth_to_uint16
+from slam.synth import (SCENES, SENSORS, KinectNoise, Renderer, Scene, SensorModel, SensorRenderer, build_scene,
+                        camera_intrinsics, frame_rng, interpolate_poses, render_dataset)
 from slam.synth.geometry import Room, SceneBuilder
+from slam.synth.render import SYNTH_START_TIME
 from slam.synth.trajectories import Leg, look_rotation
+from slam.types import Trajectory
 
 SMALL = camera_intrinsics(160, 120)
 QVGA = camera_intrinsics(320, 240)
@@ -260,3 +269,220 @@ def test_render_dataset_writes_a_consistent_tum_folder(tmp_path):
     ok = raw > 0
     assert ok.mean() > 0.8
     assert np.median(np.abs(raw[ok] / 5000.0 - clean[ok])) < 0.02  # same metric frame as the GT
+
+
+# -- sensor presets ----------------------------------------------------------------------------
+
+TINY = camera_intrinsics(80, 60)
+
+
+def _walk(scene: Scene) -> Trajectory:
+    return scene.trajectory(None, start_time=SYNTH_START_TIME)
+
+
+def _backproject(depth: np.ndarray, k, T_world_cam: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of the valid pixels of ``depth`` seen with intrinsics k from T_world_cam."""
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    p = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], 1)
+    return p @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def _fit_correction(scene: Scene, points_cam: np.ndarray, T_world_cam: np.ndarray, iters: int = 12) -> np.ndarray:
+    """The rigid C (4x4) that puts T_world_cam @ C @ points_cam onto the scene's surfaces
+    (point-to-plane Gauss-Newton against the true mesh)."""
+    C = np.eye(4)
+    for _ in range(iters):
+        p = points_cam @ C[:3, :3].T + C[:3, 3]
+        w = p @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        closest = scene.raycaster.compute_closest_points(o3d.core.Tensor(w.astype(np.float32)))
+        n_world = closest["primitive_normals"].numpy().astype(np.float64)
+        r = np.einsum("ij,ij->i", w - closest["points"].numpy(), n_world)
+        n = n_world @ T_world_cam[:3, :3]
+        keep = np.abs(r) < 0.1
+        x = np.linalg.lstsq(np.concatenate([np.cross(p, n), n], 1)[keep], -r[keep], rcond=None)[0]
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        step[:3, 3] = x[3:]
+        C = step @ C
+    return C
+
+
+def _angle_deg(T: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())))
+
+
+def test_ideal_sensor_renders_exactly_what_the_renderer_did(tmp_path, scenes):
+    scene = scenes["room"]
+    walk = _walk(scene)
+    assert SENSORS["ideal"].ideal and SensorModel("neutral").ideal
+    assert not any(SENSORS[name].ideal for name in SENSORS if name != "ideal")
+    # the sensor path with a neutral model degenerates to the plain renderer, bit for bit
+    plain = list(Renderer(scene, TINY).render_sequence(walk.poses[:3], 0))
+    neutral = list(SensorRenderer(scene, SensorModel("neutral"), 80, 60).render_sequence(walk, walk.timestamps[:3], 0))
+    for a, b in zip(plain, neutral):
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth_clean, b.depth_clean)
+        assert np.array_equal(a.depth_noisy, b.depth_noisy)
+    # and render_dataset's default and sensor="ideal" write exactly the renderer's images
+    default = render_dataset(tmp_path / "default", "room", width=80, height=60, n_frames=3, progress=False).out_dir
+    ideal = render_dataset(tmp_path / "ideal", "room", width=80, height=60, n_frames=3, progress=False,
+                           sensor="ideal").out_dir
+    files = sorted(p.relative_to(default) for p in default.rglob("*.*") if p.name != "synth.json")
+    assert len(files) == 10 and all((default / f).read_bytes() == (ideal / f).read_bytes() for f in files)
+    rgb = sorted((ideal / "rgb").glob("*.png"))
+    depth = sorted((ideal / "depth").glob("*.png"))
+    for view, rgb_file, depth_file in zip(plain, rgb, depth):
+        assert np.array_equal(cv2.cvtColor(cv2.imread(str(rgb_file)), cv2.COLOR_BGR2RGB), view.rgb)
+        assert np.array_equal(cv2.imread(str(depth_file), cv2.IMREAD_UNCHANGED), depth_to_uint16(view.depth_noisy, 5000.0))
+
+
+def test_unregistered_depth_is_the_depth_cameras_not_the_colour_cameras(scenes):
+    scene = scenes["office"]
+    walk = _walk(scene)
+    i = 200
+    t = walk.timestamps[i]
+    preset = SENSORS["kinect-unregistered"]
+    model = replace(preset, depth_bias_per_m=0.0)  # geometry and timing only
+    rig = SensorRenderer(scene, model, 80, 60, noise=None)
+    poses = rig.camera_poses(walk, t)
+    assert np.array_equal(poses.colour, walk.poses[i])  # the ground truth is the colour camera
+    late = interpolate_poses(walk.timestamps, walk.poses, t + preset.depth_time_offset_s)
+    assert np.allclose(poses.depth, late @ model.extrinsic(), atol=1e-12)
+    assert np.allclose(model.extrinsic()[:3, 3], preset.depth_position_m)
+    assert rig.colour_intrinsics == TINY and rig.depth_intrinsics.fx == pytest.approx(TINY.fx * preset.depth_focal_scale)
+    depth = rig.render(walk, t).depth_noisy
+    assert np.mean(depth > 0) > 0.95
+    # with the depth camera's own pose and intrinsics the pixels lie on the surfaces ...
+    right = scene.distance_to_surfaces(_backproject(depth, rig.depth_intrinsics, poses.depth))
+    assert np.median(right) < 1e-4 and np.percentile(right, 99) < 1e-3
+    # ... with what the dataset claims (colour intrinsics, colour pose) they do not
+    wrong = scene.distance_to_surfaces(_backproject(depth, TINY, poses.colour))
+    assert np.median(wrong) > 0.005
+    # with equal intrinsics and no time offset, the error is exactly the configured extrinsic
+    rigid_only = replace(model, depth_focal_scale=1.0, depth_principal_offset_px=(0.0, 0.0), depth_time_offset_s=0.0)
+    depth = SensorRenderer(scene, rigid_only, 80, 60, noise=None).render(walk, t).depth_noisy
+    C = _fit_correction(scene, _backproject(depth, TINY, np.eye(4)), poses.colour)
+    error = np.linalg.inv(preset.extrinsic()) @ C
+    assert np.linalg.norm(error[:3, 3]) < 0.001 and _angle_deg(error) < 0.02, (C[:3, 3], _angle_deg(C))
+    assert np.linalg.norm(C[:3, 3]) == pytest.approx(0.025, abs=0.001) and _angle_deg(C) > 0.4
+
+
+def test_registered_depth_is_reprojected_into_the_colour_camera_imperfectly(scenes):
+    scene = scenes["room"]
+    walk = _walk(scene)
+    i = 100
+    k = camera_intrinsics(160, 120)
+    ideal = Renderer(scene, k, noise=None).render_depth(walk.poses[i])
+    geometry_only = {"depth_time_offset_s": 0.0, "depth_bias_per_m": 0.0}
+
+    def error(model: SensorModel):
+        depth = SensorRenderer(scene, model, 160, 120, noise=None).render(walk, walk.timestamps[i]).depth_noisy
+        ok = (depth > 0) & (ideal > 0)
+        return float(np.median(np.abs(depth - ideal)[ok])), float(np.mean(depth == 0))
+
+    registered = replace(SENSORS["kinect-registered"], **geometry_only)
+    perfect = replace(registered, registration_position_error_m=(0.0, 0.0, 0.0),
+                      registration_rotation_error_deg=(0.0, 0.0, 0.0))
+    unregistered = replace(SENSORS["kinect-unregistered"], **geometry_only)
+    e_perfect, holes = error(perfect)
+    e_registered, _ = error(registered)
+    e_unregistered, unregistered_holes = error(unregistered)
+    assert e_perfect < 0.004  # only the nearest-pixel splatting
+    assert e_perfect + 0.001 < e_registered < 0.008  # the miscalibrated extrinsic shows
+    assert e_unregistered > 0.01
+    assert 0.01 < holes < 0.15 and unregistered_holes == 0.0  # shadows and borders nothing lands on
+
+
+def test_depth_is_sampled_later_at_the_interpolated_pose(scenes):
+    scene = scenes["room"]
+    walk = _walk(scene)
+    i, dt = 150, 0.02
+    a = dt * 30.0 % 1.0  # 0.6 of the way to the next sample
+    mid = interpolate_poses(walk.timestamps, walk.poses, walk.timestamps[i] + dt)
+    assert np.allclose(mid[:3, 3], (1 - a) * walk.poses[i + 0][:3, 3] + a * walk.poses[i + 1][:3, 3])
+    step = _angle_deg(walk.poses[i].T @ walk.poses[i + 1])
+    assert _angle_deg(walk.poses[i].T @ mid) == pytest.approx(a * step, rel=1e-3)
+    assert _angle_deg(mid.T @ walk.poses[i + 1]) == pytest.approx((1 - a) * step, rel=1e-3)
+    assert np.array_equal(interpolate_poses(walk.timestamps, walk.poses, walk.timestamps[7]), walk.poses[7])
+    ends = interpolate_poses(walk.timestamps, walk.poses, [walk.timestamps[0] - 1.0, walk.timestamps[-1] + 1.0])
+    assert np.array_equal(ends, walk.poses[[0, -1]])  # held at the ends
+    rig = SensorRenderer(scene, SensorModel("late", depth_time_offset_s=dt), 80, 60, noise=None)
+    view = rig.render(walk, walk.timestamps[i])
+    plain = Renderer(scene, TINY, noise=None)
+    assert np.array_equal(view.rgb, plain.render(walk.poses[i]).rgb)  # colour at the stamp
+    at_late, at_stamp = plain.render_depth(mid), plain.render_depth(walk.poses[i])
+    assert np.abs(view.depth_clean - at_late).max() < 1e-4
+    assert np.abs(view.depth_clean - at_stamp).mean() > 20 * np.abs(view.depth_clean - at_late).mean() + 1e-3
+
+
+def test_rolling_shutter_exposes_each_row_at_its_own_time(scenes):
+    scene = scenes["room"]
+    walk = _walk(scene)
+    i, readout = 150, 0.03
+    rig = SensorRenderer(scene, SensorModel("rs", rolling_shutter_s=readout), 80, 60, noise=None)
+    poses = rig.camera_poses(walk, walk.timestamps[i])
+    assert poses.colour.shape == (60, 4, 4)
+    for row, offset in ((0, -readout / 2), (59, readout / 2)):
+        assert np.allclose(poses.colour[row], interpolate_poses(walk.timestamps, walk.poses, walk.timestamps[i] + offset))
+    view = rig.render(walk, walk.timestamps[i])
+    plain = Renderer(scene, TINY, noise=None)
+    for row in (0, 30, 59):
+        assert np.abs(view.depth_clean[row] - plain.render_depth(poses.colour[row])[row]).max() < 1e-4
+    assert np.abs(view.depth_clean[0] - plain.render_depth(walk.poses[i])[0]).max() > 0.01
+
+
+def test_depth_bias_grows_with_range():
+    scene = _box_scene((9.0, 6.0, 2.6))
+    T = _pose((0.4, 3.0, 1.4), (1, 0, -0.35))  # along the long axis, tilted down: floor from 1.5 to 8 m
+    still = Trajectory([0.0, 1.0], [T, T])
+    model = SENSORS["kinect-unregistered"]
+    view = SensorRenderer(scene, model, 160, 120).render(still, 0.5, frame_rng(0, 0))
+    ok = (view.depth_noisy > 0) & (view.depth_clean > 0)
+    z, ratio = view.depth_clean[ok], view.depth_noisy[ok] / view.depth_clean[ok]
+    means = []
+    for lo, hi in ((1.0, 2.0), (2.0, 3.0), (3.0, 4.5)):
+        sel = (z >= lo) & (z < hi)
+        assert sel.sum() > 500
+        expected = model.depth_scale * (1 + model.depth_bias_per_m * z[sel].mean())
+        assert ratio[sel].mean() == pytest.approx(expected, abs=0.002)
+        means.append((z[sel].mean(), ratio[sel].mean()))
+    slope = (means[-1][1] - means[0][1]) / (means[-1][0] - means[0][0])
+    assert slope == pytest.approx(model.depth_bias_per_m, rel=0.3)  # 0.5 % per metre
+    ideal = SensorRenderer(scene, replace(model, depth_bias_per_m=0.0), 160, 120).render(still, 0.5, frame_rng(0, 0))
+    ok = (ideal.depth_noisy > 0) & (ideal.depth_clean > 4.0)
+    assert abs(np.mean(ideal.depth_noisy[ok] / ideal.depth_clean[ok]) - 1.0) < 0.003
+
+
+def test_synth_json_records_the_sensor_and_its_conventions(tmp_path):
+    result = render_dataset(tmp_path / "reg", "room", width=80, height=60, n_frames=3, progress=False,
+                            sensor="kinect-registered")
+    assert result.sensor == "kinect-registered"
+    meta = json.loads((result.out_dir / "synth.json").read_text())
+    model = SENSORS["kinect-registered"]
+    recorded = meta["sensor"]
+    assert recorded["name"] == "kinect-registered"
+    for key, value in asdict(model).items():
+        assert recorded[key] == (list(value) if isinstance(value, tuple) else value), key
+    assert np.allclose(recorded["T_color_depth"], model.extrinsic())
+    assert np.allclose(recorded["T_color_depth_registration"], model.registration_extrinsic())
+    assert "colour camera" in recorded["conventions"]["ground_truth"]
+    # what a reader sees: the colour camera's intrinsics and poses
+    assert json.loads((result.out_dir / "intrinsics.json").read_text()) == TINY.to_open3d_json()
+    gt = [line.split() for line in (result.out_dir / "groundtruth.txt").read_text().splitlines() if line[0] != "#"]
+    walk = build_scene("room", 0).trajectory(3)
+    assert np.allclose([[float(v) for v in row[1:4]] for row in gt], walk.poses[:, :3, 3], atol=1e-9)
+    ideal_meta = json.loads((render_dataset(tmp_path / "ideal", "room", width=80, height=60, n_frames=1,
+                                            progress=False).out_dir / "synth.json").read_text())
+    assert ideal_meta["sensor"]["name"] == "ideal"
+    with pytest.raises(SlamError, match="kinect-unregistered"):
+        render_dataset(tmp_path / "bad", "room", width=80, height=60, n_frames=1, sensor="kinect-v9")
+
+
+def test_cli_rejects_an_unknown_sensor_listing_the_presets(tmp_path):
+    result = CliRunner().invoke(cli, ["synth", str(tmp_path / "out"), "--sensor", "bad"], obj={})
+    assert result.exit_code == 2, result.output
+    assert "'bad'" in result.output and all(name in result.output for name in SENSORS)
+    assert not (tmp_path / "out").exists()
+    for command in ("synth", "demo"):  # the hand-written help lists every preset
+        text = " ".join(CliRunner().invoke(cli, [command, "--help"], obj={}).output.split()).replace("- ", "-")
+        assert all(name in text for name in SENSORS), command

@@ -10,7 +10,9 @@ The depth model follows what is measured on structured-light sensors (Khoshelham
   certainly beyond 85), along depth discontinuities, in a few random dropout blobs (specular
   or dark patches) and at scattered single pixels.
 
-Depth is in metres in the colour camera's frame (registered, no distortion), 0 = invalid.
+Depth is z-depth in metres in the frame of the camera that measures it (no distortion), 0 =
+invalid: the colour camera for the ideal sensor, the depth camera otherwise (see
+:mod:`slam.synth.sensor`, which also adds systematic bias before this noise).
 """
 
 from __future__ import annotations

@@ -4,8 +4,10 @@ One ray per pixel through the pixel centre (OpenCV pinhole, no distortion). Ray 
 have camera-z component 1, so the ray parameter of a hit *is* the z-depth that an RGB-D camera
 reports. Colour comes from the scene's baked texture atlas: the hit's barycentric coordinates
 give metric texture coordinates, sampled bilinearly (``cv2.remap``) and clamped to the hit
-surface's own texture. Depth is rendered registered to the colour camera, in the same metric
-world frame as the ground-truth poses.
+surface's own texture. With the ``ideal`` sensor, depth is rendered registered to the colour
+camera, from the same pose, in the same metric world frame as the ground-truth poses;
+:class:`SensorRenderer` renders a :class:`slam.synth.sensor.SensorModel` instead (depth from its
+own camera, pose and time, biased, optionally registered; see that module).
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ import open3d as o3d
 from slam.io.writers import write_dataset, write_text_atomic
 from slam.synth.noise import KinectNoise, NoiseBank, colour_noise
 from slam.synth.scenes import Scene, build_scene
-from slam.types import Frame, Intrinsics
+from slam.synth.sensor import DepthRegistration, SensorModel, get_sensor
+from slam.synth.trajectories import interpolate_poses
+from slam.types import Frame, Intrinsics, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -79,16 +83,33 @@ class Renderer:
 
     def cast(self, T_world_cam: np.ndarray) -> dict[str, np.ndarray]:
         """Raw ray casting for a camera pose: Open3D's result arrays, one entry per pixel, plus
-        the world ray directions (camera-z component 1)."""
+        the world ray directions (camera-z component 1).
+
+        T_world_cam: 4x4 camera-to-world (metres), or (H, 4, 4) one pose per image row (a
+        rolling shutter).
+        """
         T = np.asarray(T_world_cam, dtype=np.float64)
-        m = np.zeros((6, 4), np.float32)
-        m[:3, 3] = T[:3, 3]
-        m[3:, :3] = T[:3, :3]
-        rays = cv2.transform(self._pixels, m).reshape(-1, 6)
+        if T.ndim == 3:
+            rays = self._row_rays(T)
+        else:
+            m = np.zeros((6, 4), np.float32)
+            m[:3, 3] = T[:3, 3]
+            m[3:, :3] = T[:3, :3]
+            rays = cv2.transform(self._pixels, m).reshape(-1, 6)
         out = self.scene.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
         result = {k: v.numpy() for k, v in out.items()}
         result["directions"] = rays[:, 3:]
         return result
+
+    def _row_rays(self, T: np.ndarray) -> np.ndarray:
+        """(H*W, 6) float32 rays [origin, direction] with every image row from its own pose."""
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if T.shape != (h, 4, 4):
+            raise ValueError(f"per-row poses must be ({h}, 4, 4), got {T.shape}")
+        dirs = self._pixels[:, 0, :3].reshape(h, w, 3)
+        d = np.matmul(dirs, T[:, :3, :3].transpose(0, 2, 1).astype(np.float32))  # row h: dirs @ R_h^T
+        o = np.broadcast_to(T[:, None, :3, 3].astype(np.float32), (h, w, 3))
+        return np.ascontiguousarray(np.concatenate([o, d], axis=-1).reshape(-1, 6), dtype=np.float32)
 
     def render_depth(self, T_world_cam: np.ndarray) -> np.ndarray:
         """Clean z-depth only (HxW float32 metres, 0 where no surface is hit): the fast path."""
@@ -107,27 +128,46 @@ class Renderer:
     def shade(self, hit: dict[str, np.ndarray], rng: Optional[np.random.Generator] = None) -> RenderedView:
         """The images from a :meth:`cast` result (split so that casting the next frame can run on
         another core while this one is shaded)."""
+        rgb, depth = self.colour_image(hit), self.depth_image(hit)
+        if rng is None:
+            return RenderedView(rgb, depth, depth.copy())
+        noisy = self.noisy_depth(depth, hit, rng)
+        return RenderedView(self.noisy_colour(rgb, rng), depth, noisy)
+
+    # The pieces of shade(), also used by SensorRenderer (colour and depth from different casts).
+    def _primitives(self, hit: dict[str, np.ndarray]) -> np.ndarray:
+        return np.where(np.isfinite(hit["t_hit"]), hit["primitive_ids"], self._miss)
+
+    def colour_image(self, hit: dict[str, np.ndarray]) -> np.ndarray:
+        """HxWx3 uint8 RGB of a cast, without sensor noise."""
         h, w = self.intrinsics.height, self.intrinsics.width
-        t = hit["t_hit"]
-        found = np.isfinite(t)
-        prim = np.where(found, hit["primitive_ids"], self._miss)
+        prim = self._primitives(hit)
         bary = hit["primitive_uvs"]
         p = self.scene.tri_params[prim]
         b1, b2 = bary[:, 0], bary[:, 1]
         map_x = np.clip(p[:, 0] + b1 * p[:, 2] + b2 * p[:, 4], p[:, 6], p[:, 7]).reshape(h, w)
         map_y = np.clip(p[:, 1] + b1 * p[:, 3] + b2 * p[:, 5], p[:, 8], p[:, 9]).reshape(h, w)
-        rgb = cv2.remap(self.scene.atlas.image, map_x, map_y, cv2.INTER_LINEAR)
-        depth = np.where(found, t, np.float32(0.0)).astype(np.float32).reshape(h, w)
-        if rng is None:
-            return RenderedView(rgb, depth, depth.copy())
-        if self.noise is not None:
-            normals = self.scene.tri_normals[prim]
-            cos = np.abs(np.einsum("ij,ij->i", normals, hit["directions"])) * self._inv_len
-            noisy = self.noise.apply(depth, cos.reshape(h, w), rng, gaussian=self._depth_bank.sample(rng))
-        else:
-            noisy = depth.copy()
-        rgb = colour_noise(rgb, rng, self.rgb_noise, gaussian=self._rgb_bank.sample(rng))
-        return RenderedView(rgb, depth, noisy)
+        return cv2.remap(self.scene.atlas.image, map_x, map_y, cv2.INTER_LINEAR)
+
+    def depth_image(self, hit: dict[str, np.ndarray]) -> np.ndarray:
+        """HxW float32 clean z-depth (metres, 0 = nothing hit) of a cast."""
+        t = hit["t_hit"]
+        return np.where(np.isfinite(t), t, np.float32(0.0)).astype(np.float32).reshape(self.intrinsics.height,
+                                                                                          self.intrinsics.width)
+
+    def noisy_depth(self, depth: np.ndarray, hit: dict[str, np.ndarray], rng: np.random.Generator) -> np.ndarray:
+        """``depth`` (HxW float32 metres, seen by this cast) through the depth noise model (a
+        copy when there is none); incidence angles come from the cast's surface normals."""
+        if self.noise is None:
+            return depth.copy()
+        h, w = self.intrinsics.height, self.intrinsics.width
+        normals = self.scene.tri_normals[self._primitives(hit)]
+        cos = np.abs(np.einsum("ij,ij->i", normals, hit["directions"])) * self._inv_len
+        return self.noise.apply(depth, cos.reshape(h, w), rng, gaussian=self._depth_bank.sample(rng))
+
+    def noisy_colour(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``rgb`` plus this renderer's colour sensor noise."""
+        return colour_noise(rgb, rng, self.rgb_noise, gaussian=self._rgb_bank.sample(rng))
 
     def render_sequence(self, poses: np.ndarray, seed: int) -> Iterator[RenderedView]:
         """Render poses (N, 4, 4) in order with :func:`frame_rng` noise, casting each next frame's
@@ -141,6 +181,97 @@ class Renderer:
                 if i + 1 < len(poses):
                     pending = pool.submit(self.cast, poses[i + 1])
                 yield self.shade(hit, frame_rng(seed, i))
+
+
+class CameraPoses(NamedTuple):
+    """Where the two cameras of a :class:`SensorRenderer` are for one frame: T_world_cam
+    (camera-to-world, metres), 4x4 each, or (H, 4, 4) one pose per image row with a rolling
+    shutter."""
+
+    colour: np.ndarray
+    depth: np.ndarray
+
+
+class SensorRenderer:
+    """Renders frames as a :class:`~slam.synth.sensor.SensorModel` records them.
+
+    Colour comes from the colour camera (``colour_intrinsics`` = :func:`camera_intrinsics` of
+    the size) at the frame stamp t; depth from the depth camera (``depth_intrinsics``) at
+    ``T_world_color(t + depth_time_offset_s) @ T_color_depth``, biased, through the Kinect noise
+    model in the depth camera, then, for a registered model, reprojected into the colour camera.
+    Poses between the walk's samples are interpolated (:func:`interpolate_poses`). Two ray casts
+    per frame (one when the depth camera coincides with the colour camera).
+
+    Views: rgb HxWx3 uint8; depth_clean = the same depth without bias and noise (same camera,
+    time and registration, so depth_noisy - depth_clean is bias plus noise); depth_noisy = what
+    the sensor writes. Float32 metres, 0 = hole.
+    """
+
+    def __init__(self, scene: Scene, sensor: str | SensorModel, width: int = 640, height: int = 480,
+                 noise: Optional[KinectNoise] = KinectNoise(), rgb_noise: float = 2.0) -> None:
+        self.scene, self.sensor = scene, get_sensor(sensor)
+        self.colour_intrinsics = camera_intrinsics(width, height)
+        self.depth_intrinsics = self.sensor.depth_intrinsics(self.colour_intrinsics)
+        self.noise, self.rgb_noise = noise, float(rgb_noise)
+        self.colour = Renderer(scene, self.colour_intrinsics, noise=noise, rgb_noise=rgb_noise)
+        self.depth = (Renderer(scene, self.depth_intrinsics, noise=noise, rgb_noise=rgb_noise)
+                      if self.sensor.separate_depth_camera else self.colour)
+        self.T_color_depth = self.sensor.extrinsic()
+        self._rows = self.sensor.row_time_offsets(height)
+        self._register = (DepthRegistration(self.depth_intrinsics, self.colour_intrinsics,
+                                            self.sensor.registration_extrinsic()) if self.sensor.registered else None)
+
+    def camera_poses(self, walk: Trajectory, t: float) -> CameraPoses:
+        """Both cameras' poses for the frame stamped ``t`` (seconds) on ``walk`` (the colour
+        camera's ground-truth trajectory, T_world_color)."""
+        if self.sensor.rolling_shutter_s:
+            times = t + self._rows
+            colour = interpolate_poses(walk.timestamps, walk.poses, times)
+            depth = interpolate_poses(walk.timestamps, walk.poses, times + self.sensor.depth_time_offset_s)
+        else:
+            colour = interpolate_poses(walk.timestamps, walk.poses, t)
+            depth = interpolate_poses(walk.timestamps, walk.poses, t + self.sensor.depth_time_offset_s)
+        return CameraPoses(colour, depth @ self.T_color_depth)
+
+    def cast(self, walk: Trajectory, t: float) -> tuple[dict, dict]:
+        """Colour and depth ray casts of the frame stamped ``t`` (see :meth:`Renderer.cast`)."""
+        poses = self.camera_poses(walk, t)
+        hit_colour = self.colour.cast(poses.colour)
+        return hit_colour, (self.depth.cast(poses.depth) if self.depth is not self.colour else hit_colour)
+
+    def render(self, walk: Trajectory, t: float, rng: Optional[np.random.Generator] = None) -> RenderedView:
+        """The frame stamped ``t`` on ``walk``; rng drives the random noise (None: none; the
+        systematic defects remain)."""
+        return self.shade(*self.cast(walk, t), rng)
+
+    def shade(self, hit_colour: dict, hit_depth: dict, rng: Optional[np.random.Generator] = None) -> RenderedView:
+        """The view from a :meth:`cast` result (colour hits, depth hits)."""
+        rgb = self.colour.colour_image(hit_colour)
+        clean = self.depth.depth_image(hit_depth)
+        measured = self.sensor.bias(clean)  # systematic error first, then the random noise
+        if rng is None:
+            noisy = measured.copy()
+        else:
+            # same order of draws as Renderer.shade: depth noise, then colour noise
+            noisy = self.depth.noisy_depth(measured, hit_depth, rng)
+            rgb = self.colour.noisy_colour(rgb, rng)
+        if self._register is not None:
+            clean, noisy = self._register(clean), self._register(noisy)
+        return RenderedView(rgb, clean, noisy)
+
+    def render_sequence(self, walk: Trajectory, times: np.ndarray, seed: int) -> Iterator[RenderedView]:
+        """Frames stamped ``times`` on ``walk`` with :func:`frame_rng` noise (frame i gets
+        frame_rng(seed, i)), casting the next frame on a worker thread while one is shaded."""
+        times = np.asarray(times, dtype=np.float64)
+        if len(times) == 0:
+            return
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="raycast") as pool:
+            pending = pool.submit(self.cast, walk, times[0])
+            for i in range(len(times)):
+                hits = pending.result()
+                if i + 1 < len(times):
+                    pending = pool.submit(self.cast, walk, times[i + 1])
+                yield self.shade(*hits, frame_rng(seed, i))
 
 
 @dataclass(frozen=True)
@@ -160,6 +291,7 @@ class SynthResult:
     seconds: float
     frames_per_second: float
     build_seconds: float
+    sensor: str = "ideal"
 
 
 def render_dataset(
@@ -172,6 +304,7 @@ def render_dataset(
     layout: str = "tum",
     progress: bool = True,
     overwrite: bool = False,
+    sensor: str | SensorModel = "ideal",
 ) -> SynthResult:
     """Render a synthetic RGB-D sequence with ground truth into ``out_dir`` in ``layout``.
 
@@ -179,18 +312,31 @@ def render_dataset(
     noise all follow from it; n_frames: the first frames of the walk (None: all of it, see
     ``Scene.n_frames``); layout: see :mod:`slam.io.writers`. Colour and noisy depth are written,
     with the exact poses (T_world_cam) as ground truth, plus ``synth.json`` describing the run.
-    Raises SlamError for an unknown scene, ValueError for a bad size or frame count.
+
+    sensor: a preset name from :data:`slam.synth.sensor.SENSORS` or a SensorModel. ``ideal``
+    (the default) is one perfect camera. For the others the ground truth is the colour camera's
+    pose at the colour stamp and the intrinsics written are the colour camera's, whatever the
+    depth pixels are (see :mod:`slam.synth.sensor`); synth.json records the model.
+    Raises SlamError for an unknown scene or sensor, ValueError for a bad size or frame count.
     """
     out_dir = Path(out_dir)
+    model = get_sensor(sensor)
     intrinsics = camera_intrinsics(width, height)
     start = time.perf_counter()
     built = build_scene(scene, seed)
     trajectory = built.trajectory(n_frames, start_time=SYNTH_START_TIME)
     build_seconds = time.perf_counter() - start
-    renderer = Renderer(built, intrinsics)
+    renderer: Renderer | SensorRenderer
+    if model.ideal:  # the original single-camera path, unchanged (and one cast per frame)
+        renderer = Renderer(built, intrinsics)
+        views = renderer.render_sequence(trajectory.poses, seed)
+    else:
+        # the whole walk, so that depth later than the last frame still interpolates
+        walk = built.trajectory(None, start_time=SYNTH_START_TIME)
+        renderer = SensorRenderer(built, model, width, height)
+        views = renderer.render_sequence(walk, trajectory.timestamps, seed)
 
     def frames() -> Iterator[Frame]:
-        views = renderer.render_sequence(trajectory.poses, seed)
         for i, (stamp, view) in enumerate(zip(trajectory.timestamps, views)):
             yield Frame(index=i, timestamp=float(stamp), rgb=view.rgb, depth=view.depth_noisy)
 
@@ -211,8 +357,10 @@ def render_dataset(
         "depth_noise": asdict(renderer.noise) if renderer.noise is not None else None,
         "rgb_noise_sigma": renderer.rgb_noise,
         "world_frame": "metres, z up, floor at z=0; poses T_world_cam, camera x right, y down, z forward",
+        "sensor": model.to_json(intrinsics),
     }
     write_text_atomic(out_dir / "synth.json", json.dumps(meta, indent=2) + "\n")
-    log.info("rendered %d frames of %r at %dx%d in %.1f s (%.1f frames/s, scene built in %.1f s)",
-             len(trajectory), scene, width, height, seconds, fps, build_seconds)
-    return SynthResult(out_dir, scene, int(seed), layout, len(trajectory), intrinsics, seconds, fps, build_seconds)
+    log.info("rendered %d frames of %r (sensor %s) at %dx%d in %.1f s (%.1f frames/s, scene built in %.1f s)",
+             len(trajectory), scene, model.name, width, height, seconds, fps, build_seconds)
+    return SynthResult(out_dir, scene, int(seed), layout, len(trajectory), intrinsics, seconds, fps, build_seconds,
+                       model.name)
