@@ -167,6 +167,14 @@ def _summary(result: Any) -> str:
     lines.append(f"time         {times}")
     lines.append(f"speed        {fps['tracking']:.1f} frames/s tracking, {fps['end_to_end']:.1f} frames/s end to end")
     lines.append(f"peak memory  {m['peak_rss_mb']:.0f} MB")
+    loops = m.get("loops", {})
+    if loops.get("mode", "none") != "none":
+        line = (f"loops        {loops['mode']}: {loops.get('candidates', 0)} candidates, {loops.get('verified', 0)} "
+                f"verified, {loops.get('inconsistent', 0)} inconsistent with the odometry or each other, "
+                f"{loops.get('accepted', 0)} kept")
+        if loops.get("tracking_only"):
+            line += " -- no loop could be trusted: the trajectory is the tracked one"
+        lines.append(line)
     if "ate" in m:
         lines.append(f"ATE          rmse {m['ate']['rmse']:.4f} m, max {m['ate']['max']:.4f} m "
                      f"(tracking only: rmse {m['ate_tracking_only']['rmse']:.4f} m)")

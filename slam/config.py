@@ -115,6 +115,38 @@ class PoseGraphConfig(_Closed):
                     "(m) is removed and the graph re-optimised (RTAB-Map's RGBD/OptimizeMaxError idea)",
     )
     max_loop_residual_deg: float = Field(2.0, gt=0, description="... or by more than this (deg)")
+    max_loop_residual_sigmas: float = Field(
+        3.0, gt=0,
+        description="... and by more than this many of its own standard deviations (from its information "
+                    "matrix; RTAB-Map's OptimizeMaxError ratio)",
+    )
+    information: Literal["calibrated", "correspondences"] = Field(
+        "calibrated",
+        description="edge weights: 'calibrated' = inverse covariances, the odometry's from the model "
+                    "below and each loop's from its measured accuracy (verify.edge_sigma_*), so loops "
+                    "pull only as far as they are more accurate than the odometry between their "
+                    "keyframes; 'correspondences' = the registrations' raw point-count information "
+                    "(Open3D's reconstruction system), which trusts every edge far beyond its accuracy",
+    )
+    odometry_sigma_m: float = Field(
+        0.004, gt=0,
+        description="odometry model: translation standard deviation of one keyframe step (m), plus ...",
+    )
+    odometry_sigma_per_m: float = Field(0.05, ge=0, description="... this fraction of the step's distance")
+    odometry_sigma_deg: float = Field(
+        0.15, gt=0, description="odometry model: rotation standard deviation of one keyframe step (deg), plus ..."
+    )
+    odometry_sigma_per_deg: float = Field(0.02, ge=0, description="... this fraction of the step's rotation")
+    loop_consistency: Literal["none", "odometry", "pcm"] = Field(
+        "pcm",
+        description="which verified loops enter the graph (slam.backend.acceptance): 'odometry' = those "
+                    "whose relative pose agrees with the odometry chain within the two uncertainties "
+                    "(chi-square test); 'pcm' = those, and only the largest set of loops that agree "
+                    "with each other pairwise (PCM, Mangelson et al. 2018); 'none' = every verified loop",
+    )
+    consistency_confidence: float = Field(
+        0.99, gt=0, lt=1, description="confidence of the chi-square bound (6 degrees of freedom) of those tests"
+    )
 
 
 class MappingConfig(_Closed):
@@ -332,9 +364,10 @@ class LoopsConfig(_Closed):
     """Which loop-closure detector runs, and the config of each (``slam.frontend.loops``)."""
 
     mode: str = Field(
-        "none",
+        "hierarchical",
         description="a name of slam.frontend.loops.LOOP_MODES: the detector `slam-app process` runs "
-                    "(candidates are verified before they become pose-graph edges)",
+                    "(candidates are verified and tested for consistency before they become pose-graph "
+                    "edges); 'none' = tracking only",
     )
     hierarchical: HierarchicalConfig = HierarchicalConfig()
     retrieval: RetrievalConfig = RetrievalConfig()
@@ -441,6 +474,19 @@ class VerifyConfig(_Closed):
     min_conditioning: float = Field(
         1e-3, ge=0, description="smallest / largest eigenvalue of the information matrix: below it, "
                                 "the registration is degenerate (e.g. a single wall) and refused"
+    )
+    edge_sigma_m: float = Field(
+        0.01, gt=0,
+        description="a loop edge is never trusted beyond this translation accuracy (m): its information "
+                    "keeps the shape of the ICP correspondences' but is scaled to this standard deviation "
+                    "in its best direction, or to the disagreement of the cross-check, if larger",
+    )
+    edge_sigma_deg: float = Field(0.5, gt=0, description="... nor beyond this rotation accuracy (deg)")
+    cross_check: bool = Field(
+        True,
+        description="also register each accepted pair by depth alone (point-to-plane ICP from the PnP pose): "
+                    "how far it lands from the coloured ICP result is a measure of the edge's accuracy "
+                    "(colour misregistered from depth, a weak overlap) and widens its covariance",
     )
 
 

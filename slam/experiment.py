@@ -136,7 +136,7 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
             if len(usable) >= 3:
                 tracked = np.array([kf.pose for kf in tracking.keyframes])
                 gt_tracked = np.array([dataset.frame_poses[kf.frame_index] for kf in tracking.keyframes])
-                odometry = odometry_edges(tracking)
+                odometry = odometry_edges(tracking, config.pose_graph)
                 tracked_edges = _loops_per_mode(tracking.keyframes, modes, config, out_dir / "cache-tracked", progress)
                 real_rows: dict[str, list] = {TRACKED_ROW: [ape_stats(tracked[usable], gt_tracked[usable])]}
                 real_kept = {}
@@ -189,9 +189,11 @@ def _information(a: Keyframe, b: Keyframe, config: SlamConfig) -> np.ndarray:
     """The odometry information the tracker would give this keyframe step (from the depth images
     at the true relative pose), so the backend weighs odometry and loops as in a real run."""
     from slam.frontend.tracking import keyframe_information
+    from slam.pipeline import odometry_information
 
-    return keyframe_information(b, a, np.linalg.inv(a.pose) @ b.pose, config.tracking.odometry_distance,
-                                config.tracking.depth_max)
+    T_ab = np.linalg.inv(a.pose) @ b.pose
+    raw = keyframe_information(b, a, T_ab, config.tracking.odometry_distance, config.tracking.depth_max)
+    return odometry_information(T_ab, raw, config.pose_graph)
 
 
 def _write_keyframes(path: Path, keyframes: list[Keyframe], poses: np.ndarray) -> None:

@@ -25,13 +25,12 @@ from slam.backend.mapping import TSDFMap
 from slam.backend.pose_graph import (
     OdometryEdge,
     PoseGraphResult,
-    build_pose_graph,
-    optimise_pose_graph,
+    optimise_keyframes,
     propagate_to_frames,
     write_g2o,
     write_pose_graph_json,
 )
-from slam.config import SlamConfig, dump_config
+from slam.config import PoseGraphConfig, SlamConfig, dump_config
 from slam.errors import SlamError
 from slam.frontend.tracking import TrackingOutput, track_dataset
 from slam.io.atomic import atomic_write_text
@@ -128,12 +127,15 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     files: dict[str, Path] = {}
     loops, loop_report = find_loops(tracking.keyframes, descriptors, verifier, config, progress, timings)
     errors = _edge_errors(loops, tracking, dataset)
-    odometry = odometry_edges(tracking)
+    odometry = odometry_edges(tracking, config.pose_graph)
     graph_result = _optimise(tracking, odometry, loops, config, timings)
-    loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops))
+    loop_report.update(accepted=len(graph_result.kept_loops), pruned=len(graph_result.pruned_loops),
+                       inconsistent=len(graph_result.rejected_loops),
+                       tracking_only=bool(loops) and not graph_result.kept_loops)
     false_loops = false_edges(errors, config)
     loop_report.update(_judge_edges(loops, graph_result.kept_loops, errors, false_loops))
-    files.update(_write_loops(out_dir, loop_report, graph_result, errors))
+    drift = odometry_drift([(c.i, c.j) for c, _, _ in loop_report["rows"]], tracking, dataset)
+    files.update(_write_loops(out_dir, loop_report, graph_result, errors, drift, loops))
     frame_poses = propagate_to_frames(
         tracking.frame_poses, tracking.frame_keyframe, _keyframe_poses(tracking), graph_result.poses
     )
@@ -237,18 +239,34 @@ def _edge_errors(edges: list[LoopEdge], tracking: TrackingOutput, dataset: RGBDD
                  ) -> dict[tuple[int, int], tuple[float, float]]:
     """(metres, degrees) between each edge's T_ij and the ground-truth relative pose, for the
     edges whose two keyframes have ground truth."""
+    return relative_pose_errors({(e.i, e.j): e.T_ij for e in edges}, tracking.keyframes, dataset)
+
+
+def odometry_drift(pairs, tracking: TrackingOutput, dataset: RGBDDataset) -> dict[tuple[int, int], tuple[float, float]]:
+    """(metres, degrees) by which the *tracked* relative pose of each keyframe pair (i, j) is off
+    the ground truth: the drift a loop edge between them is there to remove. A loop edge can
+    only help where its own error is well below this."""
+    poses = {k: kf.pose for k, kf in enumerate(tracking.keyframes)}
+    return relative_pose_errors({(i, j): np.linalg.inv(poses[i]) @ poses[j] for i, j in pairs},
+                                tracking.keyframes, dataset)
+
+
+def relative_pose_errors(relative: dict, keyframes: list, dataset: RGBDDataset
+                         ) -> dict[tuple[int, int], tuple[float, float]]:
+    """relative[(i, j)] = T_ij (4x4, maps keyframe j's camera into i's) -> (metres, degrees) of
+    ``inv(T_ij_true) @ T_ij``, for the pairs whose two keyframes have ground truth."""
     from slam.frontend.tracking import rotation_angle_deg
 
     if dataset.ground_truth is None:
         return {}
     errors = {}
-    for edge in edges:
-        a, b = (tracking.keyframes[k].frame_index for k in (edge.i, edge.j))
+    for (i, j), T_ij in relative.items():
+        a, b = (keyframes[k].frame_index for k in (i, j))
         if not (dataset.has_ground_truth[a] and dataset.has_ground_truth[b]):
             continue
         truth = np.linalg.inv(dataset.frame_poses[a]) @ dataset.frame_poses[b]
-        delta = np.linalg.inv(truth) @ edge.T_ij
-        errors[(edge.i, edge.j)] = (float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta[:3, :3]))
+        delta = np.linalg.inv(truth) @ T_ij
+        errors[(i, j)] = (float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta[:3, :3]))
     return errors
 
 
@@ -322,24 +340,36 @@ def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:
 
 
 def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
-                 errors: dict[tuple[int, int], tuple[float, float]]) -> dict[str, Path]:
-    """loops.csv: every candidate with its fate (and, for verified ones with ground truth,
-    the edge's error in metres and degrees); topology.json for the hierarchical mode."""
+                 errors: dict[tuple[int, int], tuple[float, float]],
+                 drift: dict[tuple[int, int], tuple[float, float]], edges: list[LoopEdge]) -> dict[str, Path]:
+    """loops.csv: every candidate with its fate; for a verified edge the standard deviations it
+    is trusted to (``sigma_m``, ``sigma_deg``: see verify.edge_sigma_* and the cross-check); with
+    ground truth the verified edge's error (metres, degrees) and the tracked odometry's error
+    over the same keyframe pair (the drift the edge is there to remove); topology.json for the
+    hierarchical mode."""
     import csv
     import io
 
-    kept, pruned = set(graph.kept_loops), set(graph.pruned_loops)
+    kept, pruned, inconsistent = set(graph.kept_loops), set(graph.pruned_loops), graph.rejected_loops
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["i", "j", "score", "fate", "reason", "gt_error_m", "gt_error_deg"])
+    stats = {(e.i, e.j): e.stats for e in edges}
+    writer.writerow(["i", "j", "score", "fate", "reason", "sigma_m", "sigma_deg", "gt_error_m", "gt_error_deg",
+                     "odometry_error_m", "odometry_error_deg"])
     for candidate, fate, reason in report["rows"]:
         pair = (candidate.i, candidate.j)
-        if fate == "verified":
+        if fate == "verified" and pair in inconsistent:
+            fate, reason = "inconsistent", inconsistent[pair]
+        elif fate == "verified":
             fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
         if candidate.why.get("mode") == "injected":
             reason = f"injected false candidate; {reason}".rstrip("; ")
         error = errors.get(pair) if fate != "rejected" else None
-        extra = [f"{error[0]:.4f}", f"{error[1]:.2f}"] if error else ["", ""]
+        sigma = stats.get(pair, {}) if fate != "rejected" else {}
+        extra = [f"{sigma['sigma_m']:.4f}", f"{sigma['sigma_deg']:.2f}"] if "sigma_m" in sigma else ["", ""]
+        extra += [f"{error[0]:.4f}", f"{error[1]:.2f}"] if error else ["", ""]
+        odometry = drift.get(pair)
+        extra += [f"{odometry[0]:.4f}", f"{odometry[1]:.2f}"] if odometry else ["", ""]
         writer.writerow([candidate.i, candidate.j, f"{candidate.score:.6f}", fate, reason, *extra])
     files = {"loops": atomic_write_text(out_dir / "loops.csv", buffer.getvalue())}
     if report.get("topology") is not None:
@@ -350,8 +380,7 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
 def _optimise(tracking: TrackingOutput, odometry: list[OdometryEdge], loops: list[LoopEdge], config: SlamConfig,
               timings: dict) -> PoseGraphResult:
     start = time.perf_counter()
-    graph = build_pose_graph(_keyframe_poses(tracking), odometry, loops, config.pose_graph)
-    result = optimise_pose_graph(graph, config.pose_graph)
+    result = optimise_keyframes(_keyframe_poses(tracking), odometry, loops, config.pose_graph)
     timings["optimisation"] = time.perf_counter() - start
     return result
 
@@ -376,9 +405,23 @@ def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutpu
 
 
 # -- outputs ------------------------------------------------------------------------------------
-def odometry_edges(tracking: TrackingOutput) -> list[OdometryEdge]:
-    """The tracker's keyframe links as pose-graph odometry edges."""
-    return [OdometryEdge(l.i, l.j, l.T_ij, l.information, l.kind) for l in tracking.links]
+def odometry_edges(tracking: TrackingOutput, config: PoseGraphConfig) -> list[OdometryEdge]:
+    """The tracker's keyframe links as pose-graph odometry edges, their information calibrated
+    by the odometry model (see :func:`odometry_information`)."""
+    return [OdometryEdge(l.i, l.j, l.T_ij, odometry_information(l.T_ij, l.information, config), l.kind)
+            for l in tracking.links]
+
+
+def odometry_information(T_ij: np.ndarray, information: np.ndarray, config: PoseGraphConfig) -> np.ndarray:
+    """The information of a tracked step: with ``information: calibrated`` the inverse of
+    :func:`slam.backend.acceptance.step_covariance` (the tracker's shape, the model's scale);
+    zero stays zero (a tracking break); else the tracker's own."""
+    from slam.backend.acceptance import information_of, step_covariance
+
+    info = np.asarray(information, dtype=np.float64)
+    if config.information != "calibrated" or np.abs(info).max(initial=0.0) == 0.0:
+        return info
+    return information_of(step_covariance(T_ij, info, config))
 
 
 def _keyframe_poses(tracking: TrackingOutput) -> np.ndarray:

@@ -176,7 +176,7 @@ def test_verified_loops_enter_the_pose_graph(room, tmp_path):
     assert loops["mode"] == "retrieval" and loops["candidates"] >= 1
     assert loops["verified"] + sum(loops["rejections"].values()) == min(4, loops["candidates"])
     rows = (tmp_path / "run" / "loops.csv").read_text().splitlines()
-    assert rows[0] == "i,j,score,fate,reason,gt_error_m,gt_error_deg" and len(rows) == 1 + loops["candidates"]
+    assert rows[0] == "i,j,score,fate,reason,sigma_m,sigma_deg,gt_error_m,gt_error_deg,odometry_error_m,odometry_error_deg" and len(rows) == 1 + loops["candidates"]
     assert loops["verified"] >= 1
     # Every loop edge kept in the graph agrees with the ground truth.
     ds = open_dataset(room)

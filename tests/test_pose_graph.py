@@ -186,10 +186,11 @@ def test_loops_fix_drift_and_wrong_loops_are_pruned(desk_keyframes: Trajectory):
     before, after = ate(chained), ate(result.poses)
     assert before > 0.08, "the noisy chain should drift"
     assert after < 0.7 * before, f"ATE {before:.3f} m -> {after:.3f} m"
-    assert set(wrong) <= set(result.pruned_loops)
+    # Wrong loops are refused before optimisation (inconsistent) or pruned by it, never kept.
+    assert set(wrong) <= set(result.pruned_loops) | set(result.rejected_loops)
     assert not set(wrong) & set(result.kept_loops)
     assert len(set(result.kept_loops) & set(chosen)) >= 10
-    assert sorted(result.kept_loops + result.pruned_loops) == sorted((e.i, e.j) for e in loops)
+    assert sorted(result.kept_loops + result.pruned_loops + list(result.rejected_loops)) == sorted((e.i, e.j) for e in loops)
     assert all(0.25 < c <= 1.0 for c in result.loop_confidence.values())
     np.testing.assert_allclose(result.poses[0], chained[0], atol=1e-9)  # reference node fixed
     assert len(result.graph.edges) == len(odometry) + len(result.kept_loops)
@@ -212,9 +213,12 @@ def test_a_moderately_wrong_loop_the_line_process_keeps_is_removed_by_the_residu
     off[:3, 3] = [0.08, 0.0, 0.0]
     loops.append(LoopEdge(*bad, relative(truth, *bad) @ off, information_from_points(rng, 1500)))
 
-    lenient = PoseGraphConfig(max_loop_residual_m=10.0, max_loop_residual_deg=180.0)
+    # The residual check alone (no acceptance), on point-count information as Open3D's
+    # reconstruction system weighs edges: there the line process keeps the wrong loop.
+    config = PoseGraphConfig(loop_consistency="none", information="correspondences")
+    lenient = config.model_copy(update={"max_loop_residual_m": 10.0, "max_loop_residual_deg": 180.0})
     assert bad in optimise_keyframes(chained, odometry, loops, lenient).kept_loops  # the line process keeps it
-    result = optimise_keyframes(chained, odometry, loops, PoseGraphConfig())
+    result = optimise_keyframes(chained, odometry, loops, config)
     assert bad in result.pruned_loops and bad not in result.kept_loops
     assert len(set(result.kept_loops) & set(chosen)) >= 10
     assert len(result.graph.edges) == len(odometry) + len(result.kept_loops)

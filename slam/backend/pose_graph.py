@@ -89,7 +89,8 @@ class PoseGraphResult:
     that survived / were pruned, in input order; loop_confidence: final line-process weight per
     kept loop (i, j) (1 = fully trusted); graph: the optimised Open3D graph (pruned loops removed,
     for ``pose_graph.json``); seconds: wall time; optimised: False if Open3D was skipped because
-    every edge was already satisfied.
+    every edge was already satisfied; rejected_loops: (i, j) -> reason for the loops that
+    :func:`optimise_keyframes` kept out of the graph before optimising.
     """
 
     poses: np.ndarray
@@ -99,6 +100,7 @@ class PoseGraphResult:
     graph: _reg.PoseGraph | None = None
     seconds: float = 0.0
     optimised: bool = True
+    rejected_loops: dict[tuple[int, int], str] = field(default_factory=dict)
 
 
 # -- building ----------------------------------------------------------------------------------
@@ -263,25 +265,51 @@ def optimise_keyframes(
     loop_edges: Sequence[LoopEdge],
     config: PoseGraphConfig | None = None,
 ) -> PoseGraphResult:
-    """:func:`build_pose_graph` then :func:`optimise_pose_graph` with the same config."""
+    """The loops that pass :func:`slam.backend.acceptance.accept_loops` (consistency with the
+    odometry and with each other, ``config.loop_consistency``), then :func:`build_pose_graph` and
+    :func:`optimise_pose_graph` with the same config. The loops that did not pass are in
+    ``rejected_loops`` with the reason; when none passes, the graph is the odometry alone and the
+    poses are the input poses exactly."""
+    from slam.backend.acceptance import OdometryChain, accept_loops, covariance_of
+
     config = config or PoseGraphConfig()
-    return optimise_pose_graph(build_pose_graph(keyframe_poses, odometry_edges, loop_edges, config), config)
+    loop_edges = list(loop_edges)
+    chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry_edges])
+    acceptance = accept_loops(loop_edges, chain, [covariance_of(e.information) for e in loop_edges], config)
+    accepted = [loop_edges[k] for k in acceptance.accepted]
+    result = optimise_pose_graph(build_pose_graph(keyframe_poses, odometry_edges, accepted, config), config)
+    result.rejected_loops = {(loop_edges[k].i, loop_edges[k].j): reason for k, reason in acceptance.reasons.items()}
+    if loop_edges and not accepted:
+        log.warning("none of the %d verified loops is consistent with the odometry: the trajectory is the "
+                    "tracked one", len(loop_edges))
+    return result
 
 
 def _drop_inconsistent_loops(work: _reg.PoseGraph, method, criteria, option, config: PoseGraphConfig) -> _reg.PoseGraph:
-    """RTAB-Map's check after optimisation: a kept loop whose residual against the optimised
-    poses exceeds ``max_loop_residual_m`` / ``max_loop_residual_deg`` disagrees with the rest of
-    the graph although the line process kept it. The worst such loop is removed and the graph
-    re-optimised, one at a time (a wrong loop bends its neighbours too), until all agree."""
+    """RTAB-Map's check after optimisation (RGBD/OptimizeMaxError): a kept loop whose residual
+    against the optimised poses exceeds ``max_loop_residual_m`` / ``max_loop_residual_deg`` and
+    (with calibrated information) ``max_loop_residual_sigmas`` of its own standard deviation disagrees
+    with the rest of the graph although the line process kept it; a loop trusted loosely that
+    the graph rightly did not follow all the way is not one. The worst such loop is removed and
+    the graph re-optimised, one at a time (a wrong loop bends its neighbours too), until all
+    agree."""
+    from slam.backend.acceptance import covariance_of
+
     while True:
         residuals = edge_residuals(work)
         worst, worst_ratio = -1, 1.0
         for k, e in enumerate(work.edges):
             if not e.uncertain:
                 continue
+            limit_m, limit_deg = config.max_loop_residual_m, config.max_loop_residual_deg
+            if config.information == "calibrated":  # point counts are no standard deviation
+                cov = covariance_of(np.asarray(e.information))
+                sigma_m, sigma_rad = np.sqrt(np.trace(cov[3:, 3:]) / 3), np.sqrt(np.trace(cov[:3, :3]) / 3)
+                limit_m = max(limit_m, config.max_loop_residual_sigmas * sigma_m)
+                limit_deg = max(limit_deg, np.degrees(config.max_loop_residual_sigmas * sigma_rad))
             metres = float(np.linalg.norm(residuals[k, 3:]))
             degrees = float(np.degrees(np.linalg.norm(residuals[k, :3])))
-            ratio = max(metres / config.max_loop_residual_m, degrees / config.max_loop_residual_deg)
+            ratio = max(metres / limit_m, degrees / limit_deg)
             if ratio > worst_ratio:
                 worst, worst_ratio = k, ratio
         if worst < 0:

@@ -11,7 +11,11 @@ For a candidate (i, j):
 4. coloured ICP of the two RGB-D point clouds from the PnP pose (point-to-plane alone slides
    along walls), and its 6x6 information matrix;
 5. gates: inlier count and ratio, ICP fitness and RMSE, how far ICP moved the PnP pose, and
-   the conditioning of the information matrix (a degenerate view — one wall — is refused).
+   the conditioning of the information matrix (a degenerate view — one wall — is refused);
+6. the edge's accuracy: a cross-check by point-to-plane ICP on depth alone (colour plays no
+   part, so colour misregistered from depth shows as a gap between the two results), and the
+   information matrix scaled so that the edge is trusted no further than ``edge_sigma_*`` or
+   that gap, whichever is larger (:func:`slam.backend.acceptance.capped_covariance`).
 
 The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
 :class:`Rejection` naming the gate that failed; rejections are counted, never silent.
@@ -31,6 +35,7 @@ import numpy as np
 import open3d as o3d
 import pycolmap
 
+from slam.backend.acceptance import capped_covariance, information_of
 from slam.config import VerifyConfig
 from slam.frontend.features import extract
 from slam.frontend.tracking import backproject, rotation_angle_deg
@@ -154,7 +159,31 @@ class Verifier:
         stats["conditioning"] = conditioning
         if conditioning < cfg.min_conditioning:
             return Rejection(kf_i.id, kf_j.id, f"degenerate: conditioning {conditioning:.1e}", stats)
-        return LoopEdge(kf_i.id, kf_j.id, T_ij, information, score, stats)
+        sigma_m, sigma_rad = cfg.edge_sigma_m, np.radians(cfg.edge_sigma_deg)
+        if cfg.cross_check:
+            depth_only = self._depth_icp(source, target, T_ij_pnp)
+            gap = np.linalg.inv(T_ij) @ depth_only
+            stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])),
+                         cross_check_deg=rotation_angle_deg(gap[:3, :3]))
+            sigma_m = max(sigma_m, stats["cross_check_m"])
+            sigma_rad = max(sigma_rad, np.radians(stats["cross_check_deg"]))
+        stats.update(sigma_m=sigma_m, sigma_deg=float(np.degrees(sigma_rad)))
+        covariance = capped_covariance(information, sigma_rad, sigma_m)
+        return LoopEdge(kf_i.id, kf_j.id, T_ij, information_of(covariance), score, stats)
+
+    def _depth_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                   init: np.ndarray) -> np.ndarray:
+        """Point-to-plane ICP on depth alone from ``init`` (T_ij, 4x4): independent of the colour."""
+        cfg = self.config
+        try:
+            result = o3d.pipelines.registration.registration_icp(
+                source, target, cfg.icp_max_distance, init,
+                o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations),
+            )
+        except RuntimeError:
+            return init
+        return np.asarray(result.transformation)
 
     def _coloured_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                       init: np.ndarray):
