@@ -134,7 +134,9 @@ def _cached_tracking(dataset, config, cache: Path | None, name: str, timings: di
 
     if cache is None:
         return track(dataset, config, False, timings)
-    key = hashlib.sha256((str(Path(dataset.root).resolve()) + config.dataset.model_dump_json()
+    # Only what changes the tracking: the ground-truth time base does not.
+    reading = config.dataset.model_dump_json(exclude={"ground_truth_at", "depth_time_offset"})
+    key = hashlib.sha256((str(Path(dataset.root).resolve()) + reading
                           + config.tracking.model_dump_json()).encode()).hexdigest()[:16]
     path = cache / f"{name}-{key}.pkl"
     if path.is_file():

@@ -39,6 +39,21 @@ class DatasetConfig(_Closed):
     association_max_dt: float = Field(
         0.02, gt=0, description="max seconds between associated colour, depth and ground truth"
     )
+    depth_time_offset: float = Field(
+        0.0,
+        description="seconds added to a depth stamp (TUM layout) to give the time the depth image was taken, "
+                    "where ground_truth_at: depth looks the ground truth up (colour and depth are still "
+                    "associated by their stamps as listed): a sensor's depth latency. Measured on "
+                    "tum_fr1_rpy: -0.030 (its depth images were taken ~30 ms before their stamps; colour "
+                    "agrees with the motion capture within 5 ms); benchmarks/rpy_edge_error.py measures it",
+    )
+    ground_truth_at: Literal["colour", "depth"] = Field(
+        "colour",
+        description="the ground-truth pose of a frame: the sample nearest its colour stamp (the TUM "
+                    "convention, what evo compares), or interpolated at the time its depth image was "
+                    "taken (what depth-driven tracking and loop edges measure; judges loop edges fairly "
+                    "under fast motion)",
+    )
     max_skipped_fraction: float = Field(
         0.1, ge=0, le=1, description="more unusable frames than this fraction is an error"
     )
@@ -482,11 +497,18 @@ class VerifyConfig(_Closed):
                     "in its best direction, or to the disagreement of the cross-check, if larger",
     )
     edge_sigma_deg: float = Field(0.5, gt=0, description="... nor beyond this rotation accuracy (deg)")
+    refine: Literal["depth", "coloured"] = Field(
+        "depth",
+        description="the edge's final relative pose: 'depth' = point-to-plane ICP on depth alone, started "
+                    "from the coloured ICP result (measures the depth geometry, as the odometry does); "
+                    "'coloured' = the coloured ICP result. Measured on tum_fr1_rpy against the ground "
+                    "truth at the depth time: depth-only 1.10 deg, coloured 1.95 deg (median, 44 pairs)",
+    )
     cross_check: bool = Field(
         True,
-        description="also register each accepted pair by depth alone (point-to-plane ICP from the PnP pose): "
-                    "how far it lands from the coloured ICP result is a measure of the edge's accuracy "
-                    "(colour misregistered from depth, a weak overlap) and widens its covariance",
+        description="widen each edge's covariance to the gap between the coloured and the depth-only "
+                    "refinement (colour misregistered from depth, a weak overlap): two refinements that "
+                    "disagree by that much measure the pose no better",
     )
 
 

@@ -408,3 +408,29 @@ def test_time_gap_is_reported(tiny_dataset):
     assert len(ds) == 14
     gaps = [p for p in ds.report.problems if "time gap" in p]
     assert len(gaps) == 1 and "between frames 7 and 8" in gaps[0]
+
+
+def test_ground_truth_at_the_depth_time(data_dir):
+    """ground_truth_at: depth interpolates the ground truth at the depth stamp plus the depth
+    latency (slerp + linear), instead of the sample nearest the colour stamp."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from slam.io.trajectory import read_tum
+
+    folder = data_dir / "tum_fr1_xyz_2frames"
+    colour = open_dataset(folder)
+    depth = open_dataset(folder, DatasetConfig(ground_truth_at="depth", depth_time_offset=-0.03))
+    gt = read_tum(folder / "groundtruth.txt")
+    for k, stamp in enumerate([1305031102.160407 - 0.03, 1305031102.262886 - 0.03]):
+        b = int(np.searchsorted(gt.timestamps, stamp))
+        a = b - 1
+        w = (stamp - gt.timestamps[a]) / (gt.timestamps[b] - gt.timestamps[a])
+        assert 0 < w < 1
+        expected_t = (1 - w) * gt.poses[a][:3, 3] + w * gt.poses[b][:3, 3]
+        expected_r = Slerp([0, 1], Rotation.from_matrix(gt.poses[[a, b], :3, :3]))([w]).as_matrix()[0]
+        np.testing.assert_allclose(depth.frame_poses[k][:3, 3], expected_t, atol=1e-9)
+        np.testing.assert_allclose(depth.frame_poses[k][:3, :3], expected_r, atol=1e-9)
+        # the colour convention keeps the sample nearest the colour stamp
+        nearest = int(np.argmin(np.abs(gt.timestamps - colour.timestamps[k])))
+        np.testing.assert_array_equal(colour.frame_poses[k], gt.poses[nearest])
+        assert np.linalg.norm(depth.frame_poses[k][:3, 3] - colour.frame_poses[k][:3, 3]) > 1e-4

@@ -3,6 +3,8 @@ happened, and writes valid outputs — or refuses with a clear error."""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import shutil
 from pathlib import Path
@@ -191,31 +193,37 @@ def test_verified_loops_enter_the_pose_graph(room, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def room_15s(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synth15") / "room"
-    render_dataset(out, scene="room", seed=0, width=320, height=240, n_frames=450, progress=False)
+def room_walk_unregistered(tmp_path_factory) -> Path:
+    """The whole room walk (28 s: once around the room, back to the start) at 10 Hz, seen by a
+    Kinect-like sensor whose colour and depth cameras are not registered (2.5 cm apart, depth
+    15 ms late, a depth bias growing with range): the defects that make real loop edges less
+    accurate than rendered ones."""
+    out = tmp_path_factory.mktemp("synth_walk") / "room"
+    render_dataset(out, scene="room", seed=0, width=320, height=240, stride=3, sensor="kinect-unregistered",
+                   progress=False)
     return out
 
 
-def test_injected_false_loops_are_rejected_or_pruned(room_15s, tmp_path):
-    """Issue 5's false-loop experiment on the room (repeated cabinets and posters): random
-    keyframe pairs > 10 s apart are added to the detector's candidates; none may survive as a
-    wrong edge, and the ATE stays within 10 % of the run's own tracking-only ATE."""
-    result = _run(room_15s, tmp_path / "run", "dataset.stride=3", "loops.mode=retrieval",
-                  "loops.inject_false_fraction=1.0", "verify.max_candidates=8")
+def test_default_loop_closure_on_unregistered_sensor_data(room_walk_unregistered, tmp_path):
+    """Issue 9 end to end, with the default loop closure (hierarchical, verified, tested for
+    consistency) plus issue 5's false-loop experiment: random keyframe pairs > 10 s apart are
+    added to the candidates. Loops are kept, none of them wrong or injected, and the trajectory
+    is no worse than tracking alone."""
+    result = _run(room_walk_unregistered, tmp_path / "run", "loops.inject_false_fraction=0.5",
+                  "verify.max_candidates=16")
     loops = result.metrics["loops"]
-    assert loops["injected"] >= 3
-    rows = [r.split(",") for r in (tmp_path / "run" / "loops.csv").read_text().splitlines()[1:]]
-    assert sum("injected" in r[4] for r in rows) == loops["injected"]
-    ds = open_dataset(room_15s, load_config(None, ["dataset.stride=3"]).dataset)
-    stamps = read_tum(tmp_path / "run" / "keyframes.tum").timestamps
-    index = {n: int(np.argmin(np.abs(ds.timestamps - t))) for n, t in enumerate(stamps)}
+    assert loops["mode"] == "hierarchical" and loops["injected"] >= 4
+    assert loops["accepted"] >= 3, loops
+    assert loops["accepted_false"] == 0 and not loops["tracking_only"]
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "run" / "loops.csv").read_text())))
+    injected = [r for r in rows if "injected" in r["reason"]]
+    assert len(injected) == loops["injected"] and not any(r["fate"] == "accepted" for r in injected)
+    accepted = [r for r in rows if r["fate"] == "accepted"]
+    assert len(accepted) == loops["accepted"]
+    for r in accepted:  # every kept edge is close to the truth and trusted no further than measured
+        assert float(r["gt_error_m"]) < 0.05 and float(r["gt_error_deg"]) < 2.0, r
+        assert float(r["sigma_m"]) >= 0.005 and float(r["sigma_deg"]) >= 0.25
     graph = o3d.io.read_pose_graph(str(tmp_path / "run" / "pose_graph.json"))
-    from slam.frontend.tracking import rotation_angle_deg
-
-    for edge in (e for e in graph.edges if e.uncertain):
-        gi, gj = ds.frame_poses[index[edge.target_node_id]], ds.frame_poses[index[edge.source_node_id]]
-        error = np.linalg.inv(np.linalg.inv(gi) @ gj) @ np.asarray(edge.transformation)
-        assert np.linalg.norm(error[:3, 3]) < 0.10 and rotation_angle_deg(error[:3, :3]) < 5.0
+    assert sum(e.uncertain for e in graph.edges) == loops["accepted"]
     ate, tracking_only = result.metrics["ate"]["rmse"], result.metrics["ate_tracking_only"]["rmse"]
-    assert ate <= 1.10 * tracking_only + 0.002, (ate, tracking_only)
+    assert ate <= tracking_only, (ate, tracking_only)

@@ -271,6 +271,22 @@ def test_render_dataset_writes_a_consistent_tum_folder(tmp_path):
     assert np.median(np.abs(raw[ok] / 5000.0 - clean[ok])) < 0.02  # same metric frame as the GT
 
 
+def test_render_dataset_stride_keeps_every_nth_pose_of_the_walk(tmp_path):
+    result = render_dataset(tmp_path / "room", scene="room", seed=0, width=80, height=60, n_frames=9, stride=3,
+                            progress=False)
+    assert result.n_frames == 3
+    meta = json.loads((result.out_dir / "synth.json").read_text())
+    assert meta["rate_hz"] == pytest.approx(10.0)
+    gt = [line.split() for line in (result.out_dir / "groundtruth.txt").read_text().splitlines()
+          if not line.startswith("#")]
+    walk = build_scene("room", 0).trajectory(9, start_time=SYNTH_START_TIME)
+    for k in range(3):
+        assert float(gt[k][0]) == pytest.approx(walk.timestamps[3 * k], abs=1e-6)
+        assert np.allclose([float(v) for v in gt[k][1:4]], walk.poses[3 * k][:3, 3], atol=1e-9)
+    with pytest.raises(ValueError, match="stride"):
+        render_dataset(tmp_path / "bad", scene="room", width=80, height=60, n_frames=3, stride=0, progress=False)
+
+
 # -- sensor presets ----------------------------------------------------------------------------
 
 TINY = camera_intrinsics(80, 60)

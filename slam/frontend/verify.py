@@ -12,10 +12,13 @@ For a candidate (i, j):
    along walls), and its 6x6 information matrix;
 5. gates: inlier count and ratio, ICP fitness and RMSE, how far ICP moved the PnP pose, and
    the conditioning of the information matrix (a degenerate view — one wall — is refused);
-6. the edge's accuracy: a cross-check by point-to-plane ICP on depth alone (colour plays no
-   part, so colour misregistered from depth shows as a gap between the two results), and the
-   information matrix scaled so that the edge is trusted no further than ``edge_sigma_*`` or
-   that gap, whichever is larger (:func:`slam.backend.acceptance.capped_covariance`).
+6. point-to-plane ICP on depth alone from the coloured result (``refine: depth``, the
+   default): the edge then measures depth geometry, as the odometry does; colour misaligned
+   with depth (two unregistered cameras, or depth stamped ~30 ms late as in TUM fr1) only
+   guides the start. The gap between the two refinements is the cross-check;
+7. the edge's accuracy: the information matrix scaled so that the edge is trusted no further
+   than ``edge_sigma_*`` or the cross-check gap, whichever is larger
+   (:func:`slam.backend.acceptance.capped_covariance`).
 
 The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
 :class:`Rejection` naming the gate that failed; rejections are counted, never silent.
@@ -137,8 +140,15 @@ class Verifier:
         try:
             icp = self._coloured_icp(source, target, T_ij_pnp)
         except RuntimeError as exc:
-            message = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()[0]
-            return Rejection(kf_i.id, kf_j.id, f"icp: {message.split(': ')[-1][:120]}", stats)
+            # No correspondence within icp_max_distance of the PnP pose: with colour and depth
+            # from two unregistered cameras the PnP pose can be a few centimetres off. Depth
+            # alone at a wider distance brings it in, then coloured ICP as usual.
+            try:
+                icp = self._coloured_icp(source, target, self._depth_icp(source, target, T_ij_pnp, widen=4.0))
+                stats["icp_fallback"] = True
+            except RuntimeError:
+                message = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()[0]
+                return Rejection(kf_i.id, kf_j.id, f"icp: {message.split(': ')[-1][:120]}", stats)
         T_ij = np.asarray(icp.transformation)
         correction = np.linalg.inv(T_ij_pnp) @ T_ij
         stats.update(fitness=float(icp.fitness), rmse=float(icp.inlier_rmse),
@@ -151,6 +161,14 @@ class Verifier:
         if stats["icp_shift_m"] > cfg.max_icp_shift or stats["icp_turn_deg"] > cfg.max_icp_turn:
             return Rejection(kf_i.id, kf_j.id, "icp moved the pnp pose: "
                              f"{stats['icp_shift_m']:.3f} m, {stats['icp_turn_deg']:.1f} deg", stats)
+        # Depth alone from the coloured result: the edge then measures the depth geometry, as
+        # the odometry does, and colour misaligned with depth (unregistered cameras, depth
+        # stamped late: TUM fr1's depth is ~30 ms older than its colour) only guides the start.
+        T_depth = self._depth_icp(source, target, T_ij) if (cfg.cross_check or cfg.refine == "depth") else T_ij
+        gap = np.linalg.inv(T_ij) @ T_depth
+        stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])), cross_check_deg=rotation_angle_deg(gap[:3, :3]))
+        if cfg.refine == "depth":
+            T_ij = T_depth
         information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
             source, target, cfg.icp_max_distance, T_ij
         )
@@ -160,11 +178,7 @@ class Verifier:
         if conditioning < cfg.min_conditioning:
             return Rejection(kf_i.id, kf_j.id, f"degenerate: conditioning {conditioning:.1e}", stats)
         sigma_m, sigma_rad = cfg.edge_sigma_m, np.radians(cfg.edge_sigma_deg)
-        if cfg.cross_check:
-            depth_only = self._depth_icp(source, target, T_ij_pnp)
-            gap = np.linalg.inv(T_ij) @ depth_only
-            stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])),
-                         cross_check_deg=rotation_angle_deg(gap[:3, :3]))
+        if cfg.cross_check:  # two refinements that disagree by X are no better than X
             sigma_m = max(sigma_m, stats["cross_check_m"])
             sigma_rad = max(sigma_rad, np.radians(stats["cross_check_deg"]))
         stats.update(sigma_m=sigma_m, sigma_deg=float(np.degrees(sigma_rad)))
@@ -172,12 +186,13 @@ class Verifier:
         return LoopEdge(kf_i.id, kf_j.id, T_ij, information_of(covariance), score, stats)
 
     def _depth_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                   init: np.ndarray) -> np.ndarray:
-        """Point-to-plane ICP on depth alone from ``init`` (T_ij, 4x4): independent of the colour."""
+                   init: np.ndarray, widen: float = 1.0) -> np.ndarray:
+        """Point-to-plane ICP on depth alone from ``init`` (T_ij, 4x4), with correspondences up to
+        ``widen`` times icp_max_distance: independent of the colour. ``init`` if it fails."""
         cfg = self.config
         try:
             result = o3d.pipelines.registration.registration_icp(
-                source, target, cfg.icp_max_distance, init,
+                source, target, cfg.icp_max_distance * widen, init,
                 o3d.pipelines.registration.TransformationEstimationPointToPlane(),
                 o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations),
             )

@@ -117,7 +117,8 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
             f"raise dataset.association_max_dt if the clocks are offset"
         )
     records = [
-        FrameRecord(float(rgb_ts[q]), root / rgb_rows[q][1], root / depth_rows[r][1])
+        FrameRecord(float(rgb_ts[q]), root / rgb_rows[q][1], root / depth_rows[r][1],
+                    float(depth_ts[r] + config.depth_time_offset))
         for q, r in zip(q_idx, r_idx)
     ]
 

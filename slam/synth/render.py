@@ -305,6 +305,7 @@ def render_dataset(
     progress: bool = True,
     overwrite: bool = False,
     sensor: str | SensorModel = "ideal",
+    stride: int = 1,
 ) -> SynthResult:
     """Render a synthetic RGB-D sequence with ground truth into ``out_dir`` in ``layout``.
 
@@ -317,14 +318,20 @@ def render_dataset(
     (the default) is one perfect camera. For the others the ground truth is the colour camera's
     pose at the colour stamp and the intrinsics written are the colour camera's, whatever the
     depth pixels are (see :mod:`slam.synth.sensor`); synth.json records the model.
-    Raises SlamError for an unknown scene or sensor, ValueError for a bad size or frame count.
+    stride: keep every stride-th frame of those (a 30 / stride Hz recording of the same walk;
+    cheaper than rendering every frame and dropping some with ``dataset.stride``).
+    Raises SlamError for an unknown scene or sensor, ValueError for a bad size, frame count or stride.
     """
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1, got {stride}")
     out_dir = Path(out_dir)
     model = get_sensor(sensor)
     intrinsics = camera_intrinsics(width, height)
     start = time.perf_counter()
     built = build_scene(scene, seed)
     trajectory = built.trajectory(n_frames, start_time=SYNTH_START_TIME)
+    if stride > 1:
+        trajectory = Trajectory(trajectory.timestamps[::stride], trajectory.poses[::stride])
     build_seconds = time.perf_counter() - start
     renderer: Renderer | SensorRenderer
     if model.ideal:  # the original single-camera path, unchanged (and one cast per frame)
@@ -352,7 +359,7 @@ def render_dataset(
         "description": built.description,
         "layout": layout,
         "n_frames": len(trajectory),
-        "rate_hz": 30.0,
+        "rate_hz": 30.0 / stride,
         "intrinsics": intrinsics.to_open3d_json(),
         "depth_noise": asdict(renderer.noise) if renderer.noise is not None else None,
         "rgb_noise_sigma": renderer.rgb_noise,
