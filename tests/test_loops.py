@@ -627,8 +627,8 @@ def test_loops_config_is_closed_and_round_trips(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text(dump_config(config))
     assert load_config(path) == config
-    # process runs no loop mode but "none" yet, so that is the default.
-    assert yaml.safe_load(dump_config(SlamConfig()))["loops"]["mode"] == "none"
+    # process closes loops with the paper's detector unless told otherwise (issue 9).
+    assert yaml.safe_load(dump_config(SlamConfig()))["loops"]["mode"] == "hierarchical"
     for bad, fragment in [("loops.mode=foo", "unknown loop mode"), ("loops.bow.alfa=1", "unknown key"),
                           ("loops.hierarchical.k_min=50", "k_max"), ("loops.hierarchical.k_selection=knee", "k_selection")]:
         with pytest.raises(ConfigError, match=fragment):

@@ -217,8 +217,11 @@ def test_default_loop_closure_on_unregistered_sensor_data(room_walk_unregistered
     assert loops["accepted_false"] == 0 and not loops["tracking_only"]
     rows = list(csv.DictReader(io.StringIO((tmp_path / "run" / "loops.csv").read_text())))
     injected = [r for r in rows if "injected" in r["reason"]]
-    assert len(injected) == loops["injected"] and not any(r["fate"] == "accepted" for r in injected)
+    assert len(injected) == loops["injected"]
+    # A random pair > 10 s apart can be a real revisit of the room: it may be kept only if it is
+    # as close to the truth as every other kept edge (checked below with them).
     accepted = [r for r in rows if r["fate"] == "accepted"]
+    assert sum(r in accepted for r in injected) < len(injected)
     assert len(accepted) == loops["accepted"]
     for r in accepted:  # every kept edge is close to the truth and trusted no further than measured
         assert float(r["gt_error_m"]) < 0.05 and float(r["gt_error_deg"]) < 2.0, r
