@@ -504,6 +504,14 @@ class VerifyConfig(_Closed):
                     "'coloured' = the coloured ICP result. Measured on tum_fr1_rpy against the ground "
                     "truth at the depth time: depth-only 1.10 deg, coloured 1.95 deg (median, 44 pairs)",
     )
+    min_plane_conditioning: float = Field(
+        0.02, ge=0, le=1,
+        description="refine: depth is used only where the surfaces' normals pin the translation: smallest / "
+                    "largest eigenvalue of sum(n n^T) over the ICP correspondences at least this, else the "
+                    "coloured result stands (point-to-plane slides along walls and corridors). Measured: the "
+                    "rendered office's wall views 0.0008-0.0022 (depth-only slid 1-24 cm, coloured 1-3 mm off), "
+                    "tum_fr1_rpy's desk 0.036-0.31",
+    )
     cross_check: bool = Field(
         True,
         description="widen each edge's covariance to the gap between the coloured and the depth-only "

@@ -167,7 +167,10 @@ class Verifier:
         T_depth = self._depth_icp(source, target, T_ij) if (cfg.cross_check or cfg.refine == "depth") else T_ij
         gap = np.linalg.inv(T_ij) @ T_depth
         stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])), cross_check_deg=rotation_angle_deg(gap[:3, :3]))
-        if cfg.refine == "depth":
+        stats["plane_conditioning"] = point_to_plane_conditioning(source, target, T_depth, cfg.icp_max_distance)
+        # Point-to-plane slides along a wall or a corridor: there depth alone cannot fix the
+        # pose and the coloured result stands (the gap still widens its covariance).
+        if cfg.refine == "depth" and stats["plane_conditioning"] >= cfg.min_plane_conditioning:
             T_ij = T_depth
         information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
             source, target, cfg.icp_max_distance, T_ij
@@ -229,6 +232,24 @@ class Verifier:
             self._clouds[keyframe.id] = cloud
             cached = cloud
         return cached
+
+
+def point_to_plane_conditioning(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                                T: np.ndarray, max_distance: float) -> float:
+    """How well point-to-plane ICP pins the translation of ``source`` (moved by T, 4x4) onto
+    ``target`` (with normals): smallest / largest eigenvalue of ``sum n n^T`` over the
+    correspondences within ``max_distance`` (m). Near 0 on one plane (a wall: the pose slides
+    along it), larger where the normals span all three directions. 0 without correspondences."""
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
+    distance, index = cKDTree(np.asarray(target.points)).query(points, distance_upper_bound=max_distance)
+    found = np.isfinite(distance)
+    if found.sum() < 10:
+        return 0.0
+    normals = np.asarray(target.normals)[index[found]]
+    eig = np.linalg.eigvalsh(normals.T @ normals)
+    return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
 
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
