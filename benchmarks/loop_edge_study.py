@@ -76,6 +76,7 @@ def main() -> None:
     print()
     print(format_table(["dataset", "mode", "verified", "inconsistent", "kept", "false kept", "edge err median (cm / deg)",
                         "edge err p90 (cm / deg)", "drift median (cm / deg)", "edges < drift/2 (m, deg)",
+                        "vs depth camera (cm / deg)",
                         "ATE none (m)", "ATE loops (m)", "ratio"], summary))
 
 
@@ -104,10 +105,13 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
     drift = odometry_drift(pairs, tracking, dataset)
     with open(result.out_dir / "loops.csv", newline="") as handle:
         table = {(int(r["i"]), int(r["j"])): r for r in csv.DictReader(handle)}
-    rows, edge_err, drift_err, below = [], [], [], 0
+    depth_truth = _depth_camera_truth(dataset, tracking)
+    rows, edge_err, drift_err, below, depth_err = [], [], [], 0, []
     for edge in result.loop_edges:
         pair = (edge.i, edge.j)
         error, odo = result.edge_errors.get(pair), drift.get(pair)
+        if depth_truth is not None:
+            depth_err.append(_error(np.linalg.inv(depth_truth[pair[0]]) @ depth_truth[pair[1]], edge.T_ij))
         view = _view_angle(dataset, tracking, pair)
         fate = table.get(pair, {}).get("fate", "?")
         sigma = table.get(pair, {})
@@ -123,7 +127,7 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
     loops = result.metrics["loops"]
     row = [name, config.loops.mode, loops.get("verified", 0), loops.get("inconsistent", 0), loops.get("accepted", 0),
            loops.get("accepted_false"), _pct(edge_err, 50), _pct(edge_err, 90), _pct(drift_err, 50),
-           f"{below} of {len(edge_err)}", ate_none, ate_loops,
+           f"{below} of {len(edge_err)}", _pct(depth_err, 50), ate_none, ate_loops,
            (ate_loops / ate_none) if ate_none and ate_loops is not None else None]
     print(f"# {name}: {len(tracking.keyframes)} keyframes, loops stage {seconds:.1f} s", flush=True)
     return row, rows
@@ -147,6 +151,32 @@ def _cached_tracking(dataset, config, cache: Path | None, name: str, timings: di
     cache.mkdir(parents=True, exist_ok=True)
     path.write_bytes(pickle.dumps(tracking))
     return tracking
+
+
+def _depth_camera_truth(dataset, tracking) -> dict | None:
+    """For a rendered dataset with a separate depth camera (synth.json's sensor), each
+    keyframe's true depth-camera pose, T_world_color(t + depth_time_offset) @ T_color_depth:
+    what an edge registered on depth measures. None for other data."""
+    import json
+
+    from slam.io.base import interpolate_poses
+
+    meta = Path(dataset.root) / "synth.json"
+    sensor = json.loads(meta.read_text()).get("sensor") if meta.is_file() else None
+    if not sensor or "T_color_depth" not in sensor or dataset.ground_truth is None:
+        return None
+    gt = dataset.ground_truth
+    times = np.array([kf.timestamp + sensor.get("depth_time_offset_s", 0.0) for kf in tracking.keyframes])
+    found, poses = interpolate_poses(gt.timestamps, gt.poses, times, 0.05)
+    T_cd = np.asarray(sensor["T_color_depth"])
+    return {int(k): pose @ T_cd for k, pose in zip(found, poses)}
+
+
+def _error(truth: np.ndarray, measured: np.ndarray) -> tuple[float, float]:
+    from slam.frontend.tracking import rotation_angle_deg
+
+    delta = np.linalg.inv(truth) @ measured
+    return float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta[:3, :3])
 
 
 def _view_angle(dataset, tracking, pair) -> float | None:
