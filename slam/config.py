@@ -512,6 +512,13 @@ class VerifyConfig(_Closed):
                     "rendered office's wall views 0.0008-0.0022 (depth-only slid 1-24 cm, coloured 1-3 mm off), "
                     "tum_fr1_rpy's desk 0.036-0.31",
     )
+    max_cross_check_m: float = Field(
+        0.08, gt=0,
+        description="an edge whose coloured and depth-only refinements disagree by more than this (m) is "
+                    "rejected: trusted no better than that, it could not be told from a wrong loop "
+                    "(loop_eval.edge_max_error_m is 0.10)",
+    )
+    max_cross_check_deg: float = Field(4.0, gt=0, description="... or by more than this (deg)")
     cross_check: bool = Field(
         True,
         description="widen each edge's covariance to the gap between the coloured and the depth-only "

@@ -87,3 +87,18 @@ def test_a_pair_is_verified_once_and_charged_as_if_alone(keyframes):
     verifier.verify(LoopCandidate(0, 3, 0.5))
     assert verifier.cost([(0, 1), (0, 3)]) == pytest.approx(
         expected + verifier.pair_seconds[(0, 3)] + verifier.feature_seconds[3])
+
+
+def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes):
+    # The verified edge is trusted no better than the floors or the gap between its coloured
+    # and depth-only refinements; a gap beyond max_cross_check_* is a rejection, not an edge.
+    edge = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 1, 0.9))
+    assert isinstance(edge, LoopEdge), edge
+    assert edge.stats["sigma_m"] == max(VerifyConfig().edge_sigma_m, edge.stats["cross_check_m"])
+    covariance = np.linalg.inv(edge.information)
+    assert np.sqrt(np.linalg.eigvalsh(covariance[3:, 3:])[0]) >= edge.stats["sigma_m"] * 0.999
+    gap = edge.stats["cross_check_m"]
+    assert 0 < gap < VerifyConfig().max_cross_check_m
+    strict = VerifyConfig(max_cross_check_m=gap / 2)
+    refused = Verifier(keyframes, strict).verify(LoopCandidate(0, 1, 0.9))
+    assert isinstance(refused, Rejection) and refused.reason.startswith("cross-check")

@@ -167,6 +167,9 @@ class Verifier:
         T_depth = self._depth_icp(source, target, T_ij) if (cfg.cross_check or cfg.refine == "depth") else T_ij
         gap = np.linalg.inv(T_ij) @ T_depth
         stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])), cross_check_deg=rotation_angle_deg(gap[:3, :3]))
+        if stats["cross_check_m"] > cfg.max_cross_check_m or stats["cross_check_deg"] > cfg.max_cross_check_deg:
+            return Rejection(kf_i.id, kf_j.id, "cross-check: coloured and depth-only ICP disagree by "
+                             f"{stats['cross_check_m']:.3f} m, {stats['cross_check_deg']:.1f} deg", stats)
         stats["plane_conditioning"] = point_to_plane_conditioning(source, target, T_depth, cfg.icp_max_distance)
         # Point-to-plane slides along a wall or a corridor: there depth alone cannot fix the
         # pose and the coloured result stands (the gap still widens its covariance).
