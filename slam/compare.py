@@ -173,6 +173,7 @@ def _row(result: RunResult, metrics: Optional[LoopMetrics], gt, tracking) -> dic
         "accepted": loops.get("accepted", 0),
         "accepted_false": loops.get("accepted_false"),
         "pruned": loops.get("pruned", 0),
+        "inconsistent": loops.get("inconsistent", 0),
         "injected": loops.get("injected", 0),
         "rejections": loops.get("rejections", {}),
         "loop_precision": (verified_true / loops["judged"]) if loops.get("judged") else None,
@@ -204,7 +205,8 @@ def _fmt(value, digits: int = 4) -> str:
 COLUMNS = (  # (header, comparison.json key, decimals)
     ("ATE RMSE (m)", "ate_rmse", 4), ("ATE mean (m)", "ate_mean", 4), ("ATE max (m)", "ate_max", 4),
     ("candidates", "candidates", 0), ("verified", "verified", 0), ("true", "verified_true", 0),
-    ("false", "verified_false", 0), ("kept", "accepted", 0), ("false kept", "accepted_false", 0),
+    ("false", "verified_false", 0), ("inconsistent", "inconsistent", 0), ("kept", "accepted", 0),
+    ("false kept", "accepted_false", 0),
     ("loop P", "loop_precision", 2), ("loop R", "loop_recall", 2), ("cand. AP", "candidate_average_precision", 2),
     ("time (s)", "time_s", 2),
 )
@@ -243,7 +245,8 @@ def _markdown(dataset: RGBDDataset, tracking, rows: dict, table: str, gt, limits
         table,
         "ATE after SE(3) alignment over every frame. *verified*: candidates that passed verification "
         "(of the best `verify.max_candidates`); *true* / *false*: verified edges within / beyond "
-        f"{limits}° of the ground-truth relative pose; *kept*: edges "
+        f"{limits}° of the ground-truth relative pose; *inconsistent*: verified edges refused before "
+        "optimisation (they disagree with the odometry or with the other loops); *kept*: edges "
         "the robust optimiser kept; *loop P*: true / verified; *loop R*: ground-truth loop pairs "
         "closed by a kept true edge / all; *cand. AP*: average precision of the raw candidates; "
         "*time*: the mode's own description + detection + verification + optimisation.",
@@ -351,7 +354,8 @@ on {time.strftime('%Y-%m-%d %H:%M')}.</p>
 </table>
 <p>ATE after SE(3) alignment. <i>true</i> / <i>false</i>: verified edges within / beyond
 {html.escape(limits)}&deg; of the ground-truth relative pose; <i>kept</i>: edges the
-robust optimiser kept; <i>loop P</i> = true / verified; <i>loop R</i>: ground-truth loop pairs closed by a kept
+robust optimiser kept; <i>inconsistent</i>: verified edges refused before optimisation (they disagree with
+the odometry or with the other loops); <i>loop P</i> = true / verified; <i>loop R</i>: ground-truth loop pairs closed by a kept
 true edge; <i>time</i>: the mode's own description, detection, verification and optimisation.</p>
 <h2>Time per stage (s)</h2>
 <table><tr><th>mode</th>{''.join(f'<th>{s}</th>' for s in _STAGES)}</tr>{stage_rows}</table>

@@ -24,7 +24,8 @@ FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size
 # A 1.5 s clip has no real loop; a 0.3 s temporal window lets the detectors propose nearby
 # keyframes, so detection, verification and optimisation all have work to do.
 NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3"]
-REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "time_s"}
+REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "accepted", "pruned", "inconsistent",
+            "time_s"}
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +51,8 @@ def test_comparison_json_has_every_mode_and_the_required_keys(comparison):
         assert row["ate_rmse"] is not None and 0 < row["ate_rmse"] < 0.1
         assert row["verified"] <= row["candidates"]
         assert row["verified_true"] + row["verified_false"] == row["verified"]
+        # every verified edge is kept, pruned by the optimiser, or refused by the acceptance tests
+        assert row["accepted"] + row["pruned"] + row["inconsistent"] == row["verified"], row
     assert data["none"]["candidates"] == 0 and data["none"]["time_s"] < 0.1  # optimisation only
     assert data["retrieval"]["candidates"] >= 1 and data["retrieval"]["verified"] >= 1
 
