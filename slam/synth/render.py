@@ -172,15 +172,7 @@ class Renderer:
     def render_sequence(self, poses: np.ndarray, seed: int) -> Iterator[RenderedView]:
         """Render poses (N, 4, 4) in order with :func:`frame_rng` noise, casting each next frame's
         rays on a worker thread while the current frame is shaded."""
-        if len(poses) == 0:
-            return
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="raycast") as pool:
-            pending = pool.submit(self.cast, poses[0])
-            for i in range(len(poses)):
-                hit = pending.result()
-                if i + 1 < len(poses):
-                    pending = pool.submit(self.cast, poses[i + 1])
-                yield self.shade(hit, frame_rng(seed, i))
+        yield from _prefetched(self.cast, self.shade, poses, seed)
 
 
 class CameraPoses(NamedTuple):
@@ -262,16 +254,22 @@ class SensorRenderer:
     def render_sequence(self, walk: Trajectory, times: np.ndarray, seed: int) -> Iterator[RenderedView]:
         """Frames stamped ``times`` on ``walk`` with :func:`frame_rng` noise (frame i gets
         frame_rng(seed, i)), casting the next frame on a worker thread while one is shaded."""
-        times = np.asarray(times, dtype=np.float64)
-        if len(times) == 0:
-            return
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="raycast") as pool:
-            pending = pool.submit(self.cast, walk, times[0])
-            for i in range(len(times)):
-                hits = pending.result()
-                if i + 1 < len(times):
-                    pending = pool.submit(self.cast, walk, times[i + 1])
-                yield self.shade(*hits, frame_rng(seed, i))
+        yield from _prefetched(lambda t: self.cast(walk, t), lambda hits, rng: self.shade(*hits, rng),
+                               np.asarray(times, dtype=np.float64), seed)
+
+
+def _prefetched(cast, shade, items, seed: int) -> Iterator[RenderedView]:
+    """``shade(cast(item), frame_rng(seed, i))`` for every item in order, casting the next item's
+    rays on a worker thread while the current one is shaded."""
+    if len(items) == 0:
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="raycast") as pool:
+        pending = pool.submit(cast, items[0])
+        for i in range(len(items)):
+            hit = pending.result()
+            if i + 1 < len(items):
+                pending = pool.submit(cast, items[i + 1])
+            yield shade(hit, frame_rng(seed, i))
 
 
 @dataclass(frozen=True)
