@@ -159,7 +159,7 @@ def _depth_camera_truth(dataset, tracking) -> dict | None:
     what an edge registered on depth measures. None for other data."""
     import json
 
-    from slam.io.base import interpolate_poses
+    from slam.io.trajectory import poses_within
 
     meta = Path(dataset.root) / "synth.json"
     sensor = json.loads(meta.read_text()).get("sensor") if meta.is_file() else None
@@ -167,7 +167,7 @@ def _depth_camera_truth(dataset, tracking) -> dict | None:
         return None
     gt = dataset.ground_truth
     times = np.array([kf.timestamp + sensor.get("depth_time_offset_s", 0.0) for kf in tracking.keyframes])
-    found, poses = interpolate_poses(gt.timestamps, gt.poses, times, 0.05)
+    found, poses = poses_within(gt.timestamps, gt.poses, times, 0.05)
     T_cd = np.asarray(sensor["T_color_depth"])
     return {int(k): pose @ T_cd for k, pose in zip(found, poses)}
 

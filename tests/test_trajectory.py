@@ -211,3 +211,14 @@ def test_evo_reads_what_write_tum_writes(tmp_path):
     np.testing.assert_array_equal(theirs.timestamps, original.timestamps)
     np.testing.assert_array_equal(theirs.positions_xyz, original.positions)
     np.testing.assert_allclose(np.array(theirs.poses_se3), original.poses, rtol=0, atol=1e-12)
+
+
+def test_poses_within_interpolates_only_between_close_samples():
+    from slam.io.trajectory import poses_within
+
+    stamps = np.array([0.0, 0.01, 0.02, 0.5, 0.51])  # a 0.48 s gap in the middle
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = [0.0, 1.0, 2.0, 3.0, 4.0]
+    found, out = poses_within(stamps, poses, np.array([-0.001, 0.005, 0.01, 0.2, 0.505, 0.6]), 0.02)
+    assert found.tolist() == [1, 2, 4]  # before the start, inside the gap and after the end: none
+    np.testing.assert_allclose(out[:, 0, 3], [0.5, 1.0, 3.5])

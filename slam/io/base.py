@@ -18,6 +18,7 @@ import numpy as np
 
 from slam.config import DatasetConfig
 from slam.errors import DatasetError
+from slam.io.trajectory import poses_within
 from slam.types import Frame, Intrinsics, Trajectory
 
 log = logging.getLogger(__name__)
@@ -132,35 +133,6 @@ def associate(
             best[r] = int(q)
     q_idx = np.array(sorted(best.values()), dtype=int)
     return q_idx, nearest[q_idx].astype(int)
-
-
-def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, times: np.ndarray, max_dt: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Poses (T_world_cam) at ``times``, interpolated between the two samples around each time
-    (rotation by slerp, translation linearly) when both are within ``max_dt`` of it; returns the
-    indices of the times that got one and their (M, 4, 4) poses. ``stamps`` sorted ascending."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    stamps, times = np.asarray(stamps, np.float64), np.asarray(times, np.float64)
-    right = np.searchsorted(stamps, times)
-    ok = (right > 0) & (right < len(stamps))
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    right = np.clip(right, 0, len(stamps) - 1)
-    ok &= (times - stamps[left] <= max_dt) & (stamps[right] - times <= max_dt)
-    exact = np.isin(times, stamps)
-    idx = np.flatnonzero(ok | exact)
-    out = np.zeros((len(idx), 4, 4))
-    for n, k in enumerate(idx):
-        a, b = int(left[k]), int(right[k])
-        if exact[k]:
-            out[n] = poses[int(np.searchsorted(stamps, times[k]))]
-            continue
-        w = (times[k] - stamps[a]) / (stamps[b] - stamps[a])
-        rotation = Slerp([0.0, 1.0], Rotation.from_matrix(poses[[a, b], :3, :3]))([w]).as_matrix()[0]
-        out[n] = np.eye(4)
-        out[n][:3, :3] = rotation
-        out[n][:3, 3] = (1 - w) * poses[a][:3, 3] + w * poses[b][:3, 3]
-    return idx, out
 
 
 def check_timestamps(timestamps: np.ndarray, source: Path) -> None:
@@ -421,8 +393,8 @@ class RGBDDataset:
         order = np.argsort(gt.timestamps, kind="stable")
         if self.config.ground_truth_at == "depth":
             times = np.array([r.timestamp if r.depth_timestamp is None else r.depth_timestamp for r in self._records])
-            q_idx, found = interpolate_poses(gt.timestamps[order], gt.poses[order], times,
-                                             self.config.association_max_dt)
+            q_idx, found = poses_within(gt.timestamps[order], gt.poses[order], times,
+                                        self.config.association_max_dt)
             poses[q_idx] = found
         else:
             q_idx, r_idx = associate(self.timestamps, gt.timestamps[order], self.config.association_max_dt)

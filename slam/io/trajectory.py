@@ -186,3 +186,48 @@ def _write(text: str, target: Union[str, Path, IO[str]]) -> None:
         atomic_write_text(target, text)
     else:
         target.write(text)
+
+
+def interpolate_poses(timestamps: np.ndarray, poses: np.ndarray, times: np.ndarray | float) -> np.ndarray:
+    """Camera poses at arbitrary ``times`` (seconds) along a sampled walk.
+
+    timestamps: (N,) increasing seconds; poses: (N, 4, 4) T_world_cam (camera-to-world,
+    metres). Between two samples the rotation is slerped and the translation interpolated
+    linearly. Outside the walk the end pose is held (clamped, not extrapolated: the walks ease
+    in and out, so the camera is nearly still there). A time equal to a sample's stamp returns
+    that sample's pose exactly (bit for bit), so frames rendered at the sample times sit exactly
+    on the ground truth. Returns (..., 4, 4) float64 with the shape of ``times`` in front.
+    """
+    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    query = np.asarray(times, dtype=np.float64)
+    flat = query.reshape(-1)
+    if len(ts) == 1:
+        return np.broadcast_to(poses[0], (*query.shape, 4, 4)).copy()
+    i = np.clip(np.searchsorted(ts, flat, side="right") - 1, 0, len(ts) - 2)
+    alpha = np.clip((flat - ts[i]) / (ts[i + 1] - ts[i]), 0.0, 1.0)
+    out = poses[i].copy()
+    out[alpha == 1.0] = poses[i + 1][alpha == 1.0]
+    mid = (alpha > 0.0) & (alpha < 1.0)
+    if mid.any():
+        a, j, k = alpha[mid], i[mid], i[mid] + 1
+        r0 = poses[j, :3, :3]
+        rel = Rotation.from_matrix(np.einsum("nji,njk->nik", r0, poses[k, :3, :3])).as_rotvec()
+        out[mid, :3, :3] = np.einsum("nij,njk->nik", r0, Rotation.from_rotvec(rel * a[:, None]).as_matrix())
+        out[mid, :3, 3] = (1.0 - a[:, None]) * poses[j, :3, 3] + a[:, None] * poses[k, :3, 3]
+    return out.reshape(*query.shape, 4, 4)
+
+
+def poses_within(timestamps: np.ndarray, poses: np.ndarray, times: np.ndarray, max_dt: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`interpolate_poses` at the ``times`` that lie on a sample or between two samples
+    each within ``max_dt`` seconds of them (no hold at the ends, no bridging of gaps): the
+    indices of those times and their (M, 4, 4) poses. ``timestamps`` sorted ascending."""
+    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    query = np.asarray(times, dtype=np.float64).reshape(-1)
+    right = np.searchsorted(ts, query)
+    inside = (right > 0) & (right < len(ts))
+    left, right = np.clip(right - 1, 0, len(ts) - 1), np.clip(right, 0, len(ts) - 1)
+    close = inside & (query - ts[left] <= max_dt) & (ts[right] - query <= max_dt)
+    found = np.flatnonzero(close | np.isin(query, ts))
+    return found, interpolate_poses(ts, poses, query[found]).reshape(-1, 4, 4)

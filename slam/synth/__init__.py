@@ -23,7 +23,7 @@ from slam.synth.render import (
 )
 from slam.synth.scenes import SCENES, Scene, build_scene
 from slam.synth.sensor import SENSORS, SensorModel, get_sensor
-from slam.synth.trajectories import interpolate_poses
+from slam.io.trajectory import interpolate_poses
 
 # Config overrides for data rendered at 320x240: track and keep keyframes at full resolution,
 # i.e. the same images the default config tracks from 640x480 (used by `slam-app demo` and

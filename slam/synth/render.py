@@ -28,7 +28,7 @@ from slam.io.writers import write_dataset, write_text_atomic
 from slam.synth.noise import KinectNoise, NoiseBank, colour_noise
 from slam.synth.scenes import Scene, build_scene
 from slam.synth.sensor import DepthRegistration, SensorModel, get_sensor
-from slam.synth.trajectories import interpolate_poses
+from slam.io.trajectory import interpolate_poses
 from slam.types import Frame, Intrinsics, Trajectory
 
 log = logging.getLogger(__name__)

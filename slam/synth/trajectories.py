@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
-from scipy.spatial.transform import Rotation
 
 from slam.types import Trajectory
 
@@ -194,32 +193,3 @@ def make_trajectory(legs: list[Leg], seed: int, fps: float = FPS, start_time: fl
     poses[:, :3, 3] = pos
     return Trajectory(timestamps=start_time + t, poses=poses)
 
-
-def interpolate_poses(timestamps: np.ndarray, poses: np.ndarray, times: np.ndarray | float) -> np.ndarray:
-    """Camera poses at arbitrary ``times`` (seconds) along a sampled walk.
-
-    timestamps: (N,) increasing seconds; poses: (N, 4, 4) T_world_cam (camera-to-world,
-    metres). Between two samples the rotation is slerped and the translation interpolated
-    linearly. Outside the walk the end pose is held (clamped, not extrapolated: the walks ease
-    in and out, so the camera is nearly still there). A time equal to a sample's stamp returns
-    that sample's pose exactly (bit for bit), so frames rendered at the sample times sit exactly
-    on the ground truth. Returns (..., 4, 4) float64 with the shape of ``times`` in front.
-    """
-    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    query = np.asarray(times, dtype=np.float64)
-    flat = query.reshape(-1)
-    if len(ts) == 1:
-        return np.broadcast_to(poses[0], (*query.shape, 4, 4)).copy()
-    i = np.clip(np.searchsorted(ts, flat, side="right") - 1, 0, len(ts) - 2)
-    alpha = np.clip((flat - ts[i]) / (ts[i + 1] - ts[i]), 0.0, 1.0)
-    out = poses[i].copy()
-    out[alpha == 1.0] = poses[i + 1][alpha == 1.0]
-    mid = (alpha > 0.0) & (alpha < 1.0)
-    if mid.any():
-        a, j, k = alpha[mid], i[mid], i[mid] + 1
-        r0 = poses[j, :3, :3]
-        rel = Rotation.from_matrix(np.einsum("nji,njk->nik", r0, poses[k, :3, :3])).as_rotvec()
-        out[mid, :3, :3] = np.einsum("nij,njk->nik", r0, Rotation.from_rotvec(rel * a[:, None]).as_matrix())
-        out[mid, :3, 3] = (1.0 - a[:, None]) * poses[j, :3, 3] + a[:, None] * poses[k, :3, 3]
-    return out.reshape(*query.shape, 4, 4)
