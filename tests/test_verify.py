@@ -102,3 +102,28 @@ def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes)
     strict = VerifyConfig(max_cross_check_m=gap / 2)
     refused = Verifier(keyframes, strict).verify(LoopCandidate(0, 1, 0.9))
     assert isinstance(refused, Rejection) and refused.reason.startswith("cross-check")
+
+
+def test_point_to_plane_conditioning_flags_a_single_wall():
+    import open3d as o3d
+
+    from slam.frontend.verify import point_to_plane_conditioning
+
+    rng = np.random.default_rng(0)
+
+    def cloud(planes: int) -> o3d.geometry.PointCloud:
+        parts = []
+        for axis in range(planes):  # points on the planes x=0, y=0, z=0 of a 1 m corner
+            p = rng.uniform(0, 1, (2000, 3))
+            p[:, axis] = 0.0
+            parts.append(p)
+        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(parts)))
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+        return c
+
+    wall, corner = cloud(1), cloud(3)
+    assert point_to_plane_conditioning(wall, wall, np.eye(4), 0.02) < 1e-3  # slides along the wall
+    assert point_to_plane_conditioning(corner, corner, np.eye(4), 0.02) > VerifyConfig().min_plane_conditioning * 5
+    far = np.eye(4)
+    far[:3, 3] = 10.0
+    assert point_to_plane_conditioning(corner, corner, far, 0.02) == 0.0  # no correspondence at all

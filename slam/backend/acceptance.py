@@ -87,18 +87,13 @@ def capped_covariance(information: np.ndarray, sigma_rotation: float, sigma_tran
     sigma_rotation (rad) and sigma_translation (m); a diagonal covariance of those sigmas when the
     information is missing or degenerate in every direction."""
     info = np.asarray(information, dtype=np.float64)
-    floor = np.diag([sigma_rotation**2] * 3 + [sigma_translation**2] * 3)
     if not np.all(np.isfinite(info)) or np.abs(info).max(initial=0.0) == 0.0:
-        return np.eye(6) * UNBOUNDED
+        return covariance_of(info)
     top_r = np.linalg.eigvalsh(info[:3, :3])[-1]
     top_t = np.linalg.eigvalsh(info[3:, 3:])[-1]
     if top_r <= 0 or top_t <= 0:
-        return floor
-    scale = min(1.0 / (sigma_rotation**2 * top_r), 1.0 / (sigma_translation**2 * top_t))
-    scaled = info * scale
-    # A direction the information does not constrain at all is bounded, not infinite.
-    cov = np.linalg.inv(scaled + np.eye(6) / UNBOUNDED)
-    return 0.5 * (cov + cov.T)
+        return np.diag([sigma_rotation**2] * 3 + [sigma_translation**2] * 3)
+    return covariance_of(info * min(1.0 / (sigma_rotation**2 * top_r), 1.0 / (sigma_translation**2 * top_t)))
 
 
 def covariance_of(information: np.ndarray) -> np.ndarray:
@@ -108,6 +103,7 @@ def covariance_of(information: np.ndarray) -> np.ndarray:
     info = np.asarray(information, dtype=np.float64)
     if not np.all(np.isfinite(info)) or np.abs(info).max(initial=0.0) == 0.0:
         return np.eye(6) * UNBOUNDED
+    # A direction the information does not constrain at all is bounded, not infinite.
     cov = np.linalg.inv(info + np.eye(6) / UNBOUNDED)
     return 0.5 * (cov + cov.T)
 
@@ -194,9 +190,8 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
                 result.reasons[k] = "inconsistent with the other loops (not in the largest consistent set)"
         survivors = [k for k in survivors if k in clique]
     result.accepted = survivors
-    if n:
-        log.info("loop acceptance (%s, chi2 <= %.1f): %d of %d loops consistent", config.loop_consistency,
-                 threshold, len(survivors), n)
+    log.info("loop acceptance (%s, chi2 <= %.1f): %d of %d loops consistent", config.loop_consistency,
+             threshold, len(survivors), n)
     return result
 
 

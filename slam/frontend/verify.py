@@ -170,11 +170,12 @@ class Verifier:
         if stats["cross_check_m"] > cfg.max_cross_check_m or stats["cross_check_deg"] > cfg.max_cross_check_deg:
             return Rejection(kf_i.id, kf_j.id, "cross-check: coloured and depth-only ICP disagree by "
                              f"{stats['cross_check_m']:.3f} m, {stats['cross_check_deg']:.1f} deg", stats)
-        stats["plane_conditioning"] = point_to_plane_conditioning(source, target, T_depth, cfg.icp_max_distance)
-        # Point-to-plane slides along a wall or a corridor: there depth alone cannot fix the
-        # pose and the coloured result stands (the gap still widens its covariance).
-        if cfg.refine == "depth" and stats["plane_conditioning"] >= cfg.min_plane_conditioning:
-            T_ij = T_depth
+        if cfg.refine == "depth":
+            # Point-to-plane slides along a wall or a corridor: there depth alone cannot fix the
+            # pose and the coloured result stands (the gap still widens its covariance).
+            stats["plane_conditioning"] = point_to_plane_conditioning(source, target, T_depth, cfg.icp_max_distance)
+            if stats["plane_conditioning"] >= cfg.min_plane_conditioning:
+                T_ij = T_depth
         information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
             source, target, cfg.icp_max_distance, T_ij
         )
