@@ -165,7 +165,8 @@ def _summary(result: Any) -> str:
                  f"{m['tracking']['segments']} segment(s), {m['tracking']['lost_frames']} lost)")
     times = ", ".join(f"{k} {v:.1f} s" for k, v in m["time_s"].items())
     lines.append(f"time         {times}")
-    lines.append(f"speed        {fps['tracking']:.1f} frames/s tracking, {fps['end_to_end']:.1f} frames/s end to end")
+    speeds = ", ".join(f"{k.replace('_', ' ')} {v:.1f}" for k, v in fps.items())
+    lines.append(f"frames/s     {speeds}")
     lines.append(f"peak memory  {m['peak_rss_mb']:.0f} MB")
     loops = m.get("loops", {})
     if loops.get("mode", "none") != "none":

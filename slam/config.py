@@ -65,12 +65,30 @@ class TrackingConfig(_Closed):
     scale: float = Field(0.5, gt=0, le=1, description="image scale used for tracking (0.5: 640x480 -> 320x240)")
     method: Literal["point_to_plane", "hybrid"] = Field("point_to_plane", description="dense refinement loss")
     voxel_size: float = Field(0.01, gt=0, description="voxel of the local tracking model (m)")
-    block_count: int = Field(10000, gt=0, description="voxel blocks preallocated for the tracking model")
+    block_count: int = Field(
+        2000, gt=0,
+        description="voxel blocks first allocated for the tracking model (it grows as needed; "
+                    "each block of 16^3 voxels holds 32 KiB, 80 KiB with hybrid's colour)",
+    )
     depth_min: float = Field(0.1, ge=0, description="nearest depth used (m)")
     depth_max: float = Field(4.0, gt=0, description="farthest depth used (m)")
     trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation in voxels")
     odometry_distance: float = Field(0.07, gt=0, description="max point distance for dense correspondences (m)")
-    features: int = Field(800, ge=0, description="SIFT features per frame for the motion guess; 0 disables it")
+    odometry_iterations: list[int] = Field(
+        [10, 5, 3], min_length=1,
+        description="dense iterations per pyramid level, finest first (Open3D's default)",
+    )
+    guess: Literal["optical_flow", "sift"] = Field(
+        "optical_flow",
+        description="motion guess before the dense step: corners of the previous frame followed "
+                    "by pyramidal Lucas-Kanade flow, or SIFT matches; then PnP with RANSAC on "
+                    "the previous frame's depth",
+    )
+    features: int = Field(
+        300, ge=0,
+        description="corners (optical_flow) or SIFT keypoints (sift) per frame for the motion "
+                    "guess; 0 disables it",
+    )
     ratio_test: float = Field(0.8, gt=0, le=1)
     pnp_reprojection_px: float = Field(2.0, gt=0)
     pnp_min_inliers: int = Field(10, ge=6)
@@ -79,8 +97,21 @@ class TrackingConfig(_Closed):
     max_angular_speed: float = Field(360.0, gt=0, description="plausible rotation rate, deg/s")
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
+    min_conditioning: float = Field(
+        0.02, ge=0, lt=1,
+        description="a direction of the dense step whose point-to-plane information is below "
+                    "this fraction of the strongest (a single wall, a floor) is taken from the "
+                    "feature guess instead (status 'degenerate'), or the frame is lost without one",
+    )
     min_valid_depth: float = Field(0.05, ge=0, le=1, description="frames with less valid depth (fraction of pixels) are not fused")
     max_lost_frames: int = Field(5, ge=0, description="consecutive failed frames before a new segment starts")
+    reference_max_gap: int = Field(
+        10, ge=1,
+        description="frames are tracked against a raycast of the tracking model taken at the "
+                    "last keyframe; it is renewed (the frame fused, the model raycast) at every "
+                    "keyframe and after this many frames",
+    )
+    prefetch: int = Field(8, ge=0, description="frames decoded ahead of tracking on a second thread (0: none)")
     keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
     keyframe_rotation: float = Field(10.0, gt=0, description="... or this much rotation (deg)")
     keyframe_max_gap: int = Field(30, ge=1, description="... or after this many frames")

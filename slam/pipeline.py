@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import platform
 import resource
 import subprocess
@@ -149,6 +150,7 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     metrics = _metrics(dataset, tracking, graph_result, trajectory, timings)
     metrics["loops"] = {k: v for k, v in loop_report.items() if k not in ("rows", "topology", "candidate_list")}
     files["metrics"] = atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2))
+    log.info("frames/s per stage: %s", ", ".join(f"{k} {v:.1f}" for k, v in metrics["frames_per_second"].items()))
     return RunResult(out_dir, trajectory, keyframe_trajectory, metrics, files, loops,
                      list(graph_result.kept_loops), loop_report.get("candidate_list", []), errors, false_loops)
 
@@ -387,20 +389,33 @@ def _optimise(tracking: TrackingOutput, odometry: list[OdometryEdge], loops: lis
 
 def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutput, config: SlamConfig,
           out_dir: Path, progress: bool, timings: dict) -> Path:
+    """Fuse the tracked frames at their final poses into mesh.ply: frames decoded ahead on a
+    second thread, and Open3D on every core (the trajectory is fixed by now, and integration is
+    per voxel: the surface is the same on any number of threads, only its vertex order may differ)."""
+    import open3d as o3d
     from tqdm import tqdm
+
+    from slam.io.prefetch import prefetched
 
     start = time.perf_counter()
     tsdf = TSDFMap(dataset.intrinsics, config.mapping)
     usable = [k for k, s in enumerate(tracking.statuses) if s not in ("lost", "no_depth")]
     picks = usable[:: config.mapping.integrate_every]
-    for k in tqdm(picks, desc="fusion", unit="frame", disable=not progress):
-        frame = dataset[k]
-        tsdf.integrate(frame.rgb, frame.depth, frame_poses[k])
-    path = out_dir / "mesh.ply"
-    mesh = tsdf.write_mesh(path)
+    frames = prefetched((dataset[k] for k in picks), config.tracking.prefetch)
+    o3d.utility.set_max_threads(os.cpu_count() or 1)
+    try:
+        for k, frame in zip(picks, tqdm(frames, total=len(picks), desc="fusion", unit="frame",
+                                        disable=not progress)):
+            tsdf.integrate(frame.rgb, frame.depth, frame_poses[k])
+        path = out_dir / "mesh.ply"
+        mesh = tsdf.write_mesh(path)
+    finally:
+        if config.deterministic:
+            o3d.utility.set_max_threads(1)
     timings["fusion"] = time.perf_counter() - start
-    log.info("fused %d frames into %d vertices, %d triangles in %.1f s", len(picks),
-             len(mesh.vertices), len(mesh.triangles), timings["fusion"])
+    log.info("fused %d frames into %d vertices, %d triangles in %.1f s (%.1f frames/s)", len(picks),
+             len(mesh.vertices), len(mesh.triangles), timings["fusion"],
+             len(picks) / max(timings["fusion"], 1e-9))
     return path
 
 
@@ -457,8 +472,9 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
         "tracking": {"keyframes": len(tracking.keyframes), "segments": tracking.segments,
                      "statuses": tracking.counts, "lost_frames": tracking.lost_frames},
         "time_s": {**{k: round(v, 3) for k, v in timings.items()}, "total": round(total, 3)},
+        # Frames of the sequence per second of each stage, and of the whole run.
         "frames_per_second": {
-            "tracking": n / max(timings.get("tracking", 0), 1e-9),
+            **{stage: n / max(seconds, 1e-9) for stage, seconds in timings.items()},
             "end_to_end": n / max(total, 1e-9),
         },
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
+
 import numpy as np
 import pytest
 
@@ -83,7 +85,8 @@ def test_zero_depth_frames_are_lost_not_chained(rpy60):
     # Localised by features from the last good frame, but never fused nor used as a reference.
     assert [out.statuses[k] for k in sorted(broken)] == ["no_depth", "no_depth"]
     assert out.segments == 1  # two bad frames are bridged, not a new segment
-    assert all(s in ("first", "dense", "features") for k, s in enumerate(out.statuses) if k not in broken)
+    assert all(s in ("first", "dense", "degenerate", "features") for k, s in enumerate(out.statuses)
+               if k not in broken)
     assert _ate(out, rpy60).rmse < 0.05
     # No keyframe is anchored on a predicted pose.
     assert not any(kf.frame_index in broken for kf in out.keyframes)
@@ -101,7 +104,7 @@ def test_long_failure_starts_a_new_segment_with_a_weak_link(rpy60):
     assert np.all(link.information == 0)  # a guess carries no information of its own
     # The new segment really tracks again (a fresh Open3D model must get frame ids from 0).
     start = out.statuses.index("new_segment")
-    assert out.statuses[start + 1 : start + 4] == ["dense"] * 3, out.statuses[start:]
+    assert all(s in ("dense", "degenerate") for s in out.statuses[start + 1 : start + 4]), out.statuses[start:]
 
 
 def test_repeated_frame_is_tracked_as_no_motion(rpy60):
@@ -112,3 +115,100 @@ def test_repeated_frame_is_tracked_as_no_motion(rpy60):
     step = np.linalg.inv(out.frame_poses[29]) @ out.frame_poses[30]
     assert np.linalg.norm(step[:3, 3]) < 0.01
     assert out.lost_frames == 0
+
+
+class WallClip:
+    """The camera slides sideways along one textured wall 1 m ahead (nothing else in view):
+    point-to-plane alignment cannot see the slide. In memory, 160x120, 30 Hz, ground truth."""
+
+    def __init__(self, n: int = 40, step_m: float = 0.01, width: int = 160, height: int = 120):
+        from slam.types import Intrinsics
+
+        rng = np.random.default_rng(3)
+        self.intrinsics = Intrinsics(width, height, 130.0, 130.0, (width - 1) / 2, (height - 1) / 2)
+        self.rate_hz = 30.0
+        self.timestamps = np.arange(n) / self.rate_hz
+        # A texture over 2 m x 1.5 m of wall at 2 mm a texel: blobs of several sizes.
+        texture = np.zeros((750, 1000), np.float32)
+        for size in (5, 15, 45):
+            noise = rng.random((750 // size + 2, 1000 // size + 2)).astype(np.float32)
+            texture += cv2.resize(noise, (1000, 750), interpolation=cv2.INTER_CUBIC)[:750, :1000]
+        self.texture = cv2.normalize(texture, None, 20, 235, cv2.NORM_MINMAX)
+        self.poses = np.repeat(np.eye(4)[None], n, axis=0)
+        self.poses[:, 0, 3] = step_m * np.arange(n)
+        self.depth_m = 1.0
+
+    def __len__(self):
+        return len(self.timestamps)
+
+    def __iter__(self):
+        from slam.types import Frame
+
+        k = self.intrinsics
+        u, v = np.meshgrid(np.arange(k.width), np.arange(k.height))
+        for i, pose in enumerate(self.poses):
+            x = (u - k.cx) / k.fx * self.depth_m + pose[0, 3]
+            y = (v - k.cy) / k.fy * self.depth_m
+            map_x = ((x + 0.6) / 0.002).astype(np.float32)
+            map_y = ((y + 0.6) / 0.002).astype(np.float32)
+            gray = cv2.remap(self.texture, map_x, map_y, cv2.INTER_LINEAR)
+            rgb = np.repeat(gray[..., None], 3, axis=2).astype(np.uint8)
+            # Kinect-like noise (2 mm at 1 m), so the plane is nearly, not exactly, singular.
+            noise = np.random.default_rng(100 + i).normal(0, 0.002, (k.height, k.width))
+            depth = (self.depth_m + noise).astype(np.float32)
+            yield Frame(index=i, timestamp=float(self.timestamps[i]), rgb=rgb, depth=depth)
+
+
+def test_sliding_along_a_single_wall_is_taken_from_the_features_not_silently_lost():
+    clip = WallClip()
+    out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0))
+    # Point-to-plane alone sees no motion in front of a plane: the slide comes from the guess,
+    # for the weak directions ("degenerate") or whole where the dense step fails ("features").
+    assert out.counts.get("degenerate", 0) >= len(clip) // 2, out.counts
+    assert out.counts.get("dense", 0) == 0 and out.lost_frames == 0, out.counts
+    travelled = out.frame_poses[-1][:3, 3] - out.frame_poses[0][:3, 3]
+    truth = clip.poses[-1][:3, 3] - clip.poses[0][:3, 3]
+    assert np.linalg.norm(travelled - truth) < 0.02, (travelled, truth)
+
+
+def test_a_single_wall_without_a_feature_guess_is_reported_lost():
+    clip = WallClip(n=12)
+    out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, features=0))
+    # Nothing can tell the slide: every frame after the first is lost, none is a silent "dense".
+    assert "dense_only" not in out.statuses and "degenerate" not in out.statuses
+    assert out.lost_frames == len(clip) - 1
+
+
+def test_degenerate_directions_of_a_plane_and_of_a_corner():
+    from slam.frontend.tracking import point_to_plane_information, weak_direction_projector
+
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, 500), rng.uniform(-1, 1, 500), np.ones(500)])
+    normals = np.tile([0.0, 0.0, -1.0], (500, 1))
+    P = weak_direction_projector(point_to_plane_information(wall, normals), 1.0, 0.02)
+    # A plane pins its normal's translation and the two tilts; it leaves two slides and the turn.
+    assert P is not None and np.isclose(np.trace(P), 3.0)
+    assert np.allclose(P @ [0, 0, 0, 1, 0, 0], [0, 0, 0, 1, 0, 0], atol=1e-6)  # x slide is weak
+    assert np.allclose(P @ [0, 0, 0, 0, 0, 1], 0, atol=1e-6)  # the normal's translation is not
+    # Three perpendicular walls pin everything.
+    pts, nrm = [], []
+    for axis in range(3):
+        p = rng.uniform(-1, 1, (500, 3))
+        p[:, axis] = 1.0
+        n = np.zeros((500, 3))
+        n[:, axis] = -1.0
+        pts.append(p)
+        nrm.append(n)
+    info = point_to_plane_information(np.vstack(pts), np.vstack(nrm))
+    assert weak_direction_projector(info, 1.0, 0.02) is None
+
+
+def test_two_runs_give_the_same_trajectory(rpy60, rpy60_tracked):
+    from slam.config import SlamConfig
+    from slam.pipeline import prepare
+
+    prepare(SlamConfig())  # the product's default: Open3D on one thread, seeded
+    first = track_dataset(rpy60, TrackingConfig())
+    second = track_dataset(rpy60, TrackingConfig())
+    assert np.array_equal(first.frame_poses, second.frame_poses)
+    assert first.statuses == second.statuses

@@ -1,18 +1,32 @@
-"""RGB-D tracking: feature-based motion guess, dense frame-to-model refinement, keyframes.
+"""RGB-D tracking: a cheap motion guess, dense refinement against a raycast model, keyframes.
 
 Per frame (online):
-1. a motion guess from SIFT matches of the previous frame back-projected with its depth and
+1. a motion guess: corners of the previous frame followed into this one by pyramidal
+   Lucas-Kanade optical flow (or SIFT matches), back-projected with the previous depth and
    solved by PnP with RANSAC (OpenCV) — dense odometry alone under-rotates on fast turns
    (measured on tum_fr1_rpy: 0.46 m ATE without a guess, 0.03 m with it);
-2. dense refinement against a raycast of the local TSDF model at the guessed pose
-   (Open3D ``t.pipelines.slam.Model``, point-to-plane or hybrid);
-3. a plausibility check: enough fitness, motion within what the frame rate allows, and dense
+2. dense point-to-plane (or hybrid) refinement, Open3D's multi-scale RGB-D odometry, from the
+   guess against the *reference*: a raycast of the local TSDF tracking model taken at the last
+   keyframe. The model is fused and raycast only when the reference is renewed (at every
+   keyframe and every ``reference_max_gap`` frames), not at every frame: that was 70 % of the
+   time per frame (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread);
+3. a degeneracy check: the point-to-plane information of the reference (its points and
+   normals) is split into directions; those carrying less than ``min_conditioning`` of the
+   strongest (the two in-plane translations and the turn about the normal in front of a single
+   wall) are taken from the feature guess (status "degenerate": the remapping of Zhang & Singh,
+   ICRA 2016). Without a guess such a frame is *lost*, never silently slid along the wall;
+4. a plausibility check: enough fitness, motion within what the frame rate allows, and dense
    refinement agreeing with the feature guess; otherwise the feature guess alone is taken,
    and when neither holds, tracking is *lost*: the step is never chained as identity; a new
    segment starts (its own model) and the break is recorded for the pose graph.
 
 Keyframes are taken by motion (translation / rotation since the last keyframe) or after a
 maximum number of frames; each keeps a downscaled copy of its images for loop closure.
+
+Repeatability: with ``deterministic`` (the default) Open3D runs on one thread; on two its
+odometry reductions and its raycast race (measured: 0.6 mm over 59 frames, 7 % of raycast
+pixels differ between two runs). Decoding runs on a second thread either way (see
+:mod:`slam.io.prefetch`), and nothing in the tracker depends on timing.
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 from slam.config import TrackingConfig
+from slam.io.prefetch import prefetched
 from slam.types import Frame, Intrinsics, Keyframe
 
 log = logging.getLogger(__name__)
@@ -37,7 +52,8 @@ class TrackStep:
 
     status: "first" (first frame), "dense" (feature guess + dense refinement accepted),
     "features" (dense rejected, feature guess kept), "dense_only" (no feature guess, dense
-    accepted), "lost" (nothing plausible: the pose is only a prediction, the frame is not
+    accepted), "degenerate" (dense refinement ill-conditioned: its weak directions taken from the
+    feature guess), "lost" (nothing plausible: the pose is only a prediction, the frame is not
     fused, and the next frame is tracked against the same model), or "new_segment" (lost for
     more than ``max_lost_frames``: a new segment with its own model starts here), or
     "no_depth" (too little valid depth: localised by features only, not fused, not a keyframe).
@@ -55,8 +71,9 @@ class TrackStep:
 @dataclass
 class _FeatureFrame:
     keypoints: np.ndarray  # (N, 2) pixel coordinates at tracking scale
-    descriptors: Optional[np.ndarray]
+    descriptors: Optional[np.ndarray]  # SIFT descriptors, or None for optical flow
     depth: np.ndarray
+    gray: Optional[np.ndarray] = None  # the image the optical flow starts from
 
 
 def rotation_angle_deg(rotation: np.ndarray) -> float:
@@ -92,8 +109,77 @@ def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> tu
     return np.stack([x, y, z], axis=1), mask
 
 
+def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """6x6 Gauss-Newton information of point-to-plane alignment onto ``points`` (N, 3) with
+    ``normals`` (N, 3), for a small motion (rotation vector, translation) applied on the left,
+    in Open3D's order (rotation first): sum of J^T J with J = [p x n, n]."""
+    J = np.hstack([np.cross(points, normals), normals])
+    return J.T @ J
+
+
+def weak_direction_projector(information: np.ndarray, lever_m: float, min_ratio: float) -> Optional[np.ndarray]:
+    """Projector (6x6, on (rotation vector, translation)) onto the directions whose information
+    is below ``min_ratio`` of the strongest, or None when there is none.
+
+    Rotations are weighed as the displacement they cause at ``lever_m`` (the scene's depth) so
+    that radians and metres compare."""
+    S = np.diag([lever_m] * 3 + [1.0] * 3)
+    S_inv = np.linalg.inv(S)
+    scaled = S_inv @ information @ S_inv
+    values, vectors = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    if values[-1] <= 0:
+        return np.eye(6)
+    weak = vectors[:, values < min_ratio * values[-1]]
+    if weak.shape[1] == 0:
+        return None
+    return S_inv @ weak @ weak.T @ S
+
+
+def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.ndarray) -> np.ndarray:
+    """``dense`` (T_ref_cur) with its motion along ``projector``'s directions replaced by that of
+    ``guess``: the small left correction E = guess @ inv(dense) is projected and applied."""
+    E = guess @ np.linalg.inv(dense)
+    xi = np.concatenate([cv2.Rodrigues(E[:3, :3])[0][:, 0], E[:3, 3]])
+    xi = projector @ xi
+    correction = np.eye(4)
+    correction[:3, :3] = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
+    correction[:3, 3] = xi[3:]
+    return correction @ dense
+
+
+def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4,
+                    max_jump: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) and unit normals (N, 3), camera frame, on a ``step``-pixel grid of a depth
+    image (metres, 0 = none): normals from the cross product of central differences, where the
+    four neighbours are valid and within ``max_jump`` of the centre."""
+    h, w = depth_m.shape
+    k = intrinsics
+    rows = np.arange(step, h - step, step)
+    cols = np.arange(step, w - step, step)
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+
+    def points(r, c):
+        z = depth_m[r, c]
+        return np.stack([(c - k.cx) * z / k.fx, (r - k.cy) * z / k.fy, z], axis=-1)
+
+    p = points(rr, cc)
+    right, left = points(rr, cc + step), points(rr, cc - step)
+    down, up = points(rr + step, cc), points(rr - step, cc)
+    z = p[..., 2]
+    ok = z > 0
+    for q in (right, left, down, up):
+        ok &= (q[..., 2] > 0) & (np.abs(q[..., 2] - z) < max_jump)
+    n = np.cross(right - left, down - up)
+    norm = np.linalg.norm(n, axis=-1)
+    ok &= norm > 0
+    n = n[ok] / norm[ok][:, None]
+    return p[ok], n
+
+
 class Tracker:
     """Online RGB-D tracker; call :meth:`track` with every frame in order."""
+
+    _TRACKED = ("first", "dense", "dense_only", "features", "degenerate", "new_segment")
 
     def __init__(self, intrinsics: Intrinsics, config: TrackingConfig, rate_hz: float) -> None:
         self.config = config
@@ -109,12 +195,18 @@ class Tracker:
             "point_to_plane": o3d.t.pipelines.odometry.Method.PointToPlane,
             "hybrid": o3d.t.pipelines.odometry.Method.Hybrid,
         }[config.method]
-        self._sift = cv2.SIFT_create(nfeatures=config.features) if config.features else None
+        self._criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n))
+                          for n in config.odometry_iterations]
+        self._sift = (cv2.SIFT_create(nfeatures=config.features)
+                      if config.features and config.guess == "sift" else None)
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
-        self._frame = o3d.t.pipelines.slam.Frame(self.intrinsics.height, self.intrinsics.width, self._K, self._device)
-        self._raycast = o3d.t.pipelines.slam.Frame(self.intrinsics.height, self.intrinsics.width, self._K, self._device)
-        self._model: Optional[o3d.t.pipelines.slam.Model] = None
-        self._model_frames = 0
+        self._grid: Optional[o3d.t.geometry.VoxelBlockGrid] = None
+        self._reference: Optional[o3d.t.geometry.RGBDImage] = None
+        self._reference_pose = np.eye(4)
+        self._weak: Optional[np.ndarray] = None  # projector onto the reference's weak directions
+        self._since_reference = 0
+        self.references = 0
+        self._source: Optional[o3d.t.geometry.RGBDImage] = None
         self._previous: Optional[_FeatureFrame] = None
         self._previous_pose = np.eye(4)
         self._previous_timestamp = 0.0
@@ -133,7 +225,7 @@ class Tracker:
         features = self._features(rgb, depth)
         if np.count_nonzero(depth) < self.config.min_valid_depth * depth.size:
             step = self._no_depth_step(frame, features)
-        elif self._model is None:
+        elif self._grid is None:
             self._set_input(rgb, depth)
             step = self._start_segment(frame, features, self._previous_pose)
         else:
@@ -143,6 +235,10 @@ class Tracker:
         keyframe = self._maybe_keyframe(frame, step)
         if keyframe is not None:
             step = TrackStep(**{**step.__dict__, "keyframe": keyframe})
+        if step.status in self._TRACKED and step.status not in ("first", "new_segment"):
+            self._since_reference += 1
+            if keyframe is not None or self._since_reference >= self.config.reference_max_gap:
+                self._renew_reference(step.pose)
         return step
 
     # -- internals ----------------------------------------------------------------------------
@@ -155,36 +251,85 @@ class Tracker:
         return rgb, depth
 
     def _features(self, rgb: np.ndarray, depth: np.ndarray) -> Optional[_FeatureFrame]:
-        if self._sift is None:
+        cfg = self.config
+        if not cfg.features:
             return None
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
-        uv = np.array([kp.pt for kp in keypoints], dtype=np.float64).reshape(-1, 2)
-        return _FeatureFrame(uv, descriptors, depth)
+        if cfg.guess == "sift":
+            keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+            uv = np.array([kp.pt for kp in keypoints], dtype=np.float64).reshape(-1, 2)
+            return _FeatureFrame(uv, descriptors, depth)
+        # Corners only where there is depth: the flow's start points are back-projected.
+        mask = (depth > 0).astype(np.uint8)
+        corners = cv2.goodFeaturesToTrack(gray, cfg.features, 0.01, 7, mask=mask)
+        uv = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
+        return _FeatureFrame(uv, None, depth, gray)
 
     def _set_input(self, rgb: np.ndarray, depth: np.ndarray) -> None:
         depth_mm = np.clip(depth * 1000.0, 0, 65535).astype(np.uint16)
-        self._frame.set_data_from_image("depth", o3d.t.geometry.Image(o3c.Tensor(depth_mm)))
-        self._frame.set_data_from_image("color", o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))))
-
-    def _new_model(self, pose: np.ndarray) -> None:
-        cfg = self.config
-        self._model = o3d.t.pipelines.slam.Model(
-            cfg.voxel_size, 16, cfg.block_count, o3c.Tensor(pose), self._device
+        self._source = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))),
+            o3d.t.geometry.Image(o3c.Tensor(depth_mm)),
         )
-        self._model_frames = 0
 
-    def _integrate(self, pose: np.ndarray) -> None:
+    def _new_model(self) -> None:
         cfg = self.config
-        assert self._model is not None
-        self._model.update_frame_pose(self._model_frames, o3c.Tensor(pose))
-        self._model.integrate(self._frame, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier)
-        self._model_frames += 1
+        colour = cfg.method == "hybrid"
+        names = ("tsdf", "weight", "color") if colour else ("tsdf", "weight")
+        self._grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=names,
+            attr_dtypes=(o3c.float32,) * len(names),
+            attr_channels=((1), (1), (3)) if colour else ((1), (1)),
+            voxel_size=cfg.voxel_size, block_resolution=16, block_count=cfg.block_count,
+            device=self._device,
+        )
+
+    def _renew_reference(self, pose: np.ndarray) -> None:
+        """Fuse the current frame into the tracking model at ``pose`` and raycast the model
+        there: the reference the next frames are tracked against."""
+        cfg = self.config
+        assert self._grid is not None and self._source is not None
+        extrinsic = o3c.Tensor(np.linalg.inv(pose))
+        depth, colour = self._source.depth, self._source.color
+        blocks = self._grid.compute_unique_block_coordinates(
+            depth, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
+        )
+        hybrid = cfg.method == "hybrid"
+        if hybrid:
+            self._grid.integrate(blocks, depth, colour, self._K, extrinsic, 1000.0, cfg.depth_max,
+                                 cfg.trunc_voxel_multiplier)
+        else:
+            self._grid.integrate(blocks, depth, self._K, extrinsic, 1000.0, cfg.depth_max,
+                                 cfg.trunc_voxel_multiplier)
+        k = self.intrinsics
+        cast = self._grid.ray_cast(
+            blocks, self._K, extrinsic, k.width, k.height, ["depth", "color"] if hybrid else ["depth"],
+            1000.0, cfg.depth_min, cfg.depth_max, 0.0, cfg.trunc_voxel_multiplier, 8,
+        )
+        model_depth = cast["depth"]
+        if hybrid:
+            model_colour = o3d.t.geometry.Image(
+                o3c.Tensor(np.clip(cast["color"].numpy(), 0, 255).astype(np.uint8))
+            )
+        else:
+            model_colour = colour  # unused by point-to-plane
+        self._reference = o3d.t.geometry.RGBDImage(model_colour, o3d.t.geometry.Image(model_depth))
+        self._reference_pose = pose.copy()
+        self._since_reference = 0
+        self.references += 1
+        depth_m = model_depth.numpy()[..., 0] / 1000.0 if model_depth.ndim == 3 else model_depth.numpy() / 1000.0
+        points, normals = surface_samples(depth_m, k)
+        if len(points) < 6:
+            self._weak = np.eye(6)
+        else:
+            lever = float(np.median(points[:, 2]))
+            self._weak = weak_direction_projector(point_to_plane_information(points, normals), lever,
+                                                  cfg.min_conditioning)
 
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
-        self._new_model(pose)
-        self._integrate(pose)
+        self._new_model()
+        self._renew_reference(pose)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
         self._last_keyframe_pose = None
@@ -203,44 +348,51 @@ class Tracker:
             dt = 1.0 / self.rate_hz
         guess, inliers = self._feature_guess(features)
         base = self._previous_pose @ (guess if guess is not None else self._velocity_for(dt))
-        assert self._model is not None
-        # Open3D's model counts frames from its own start: a fresh model given a first id of 2
-        # or more raycasts nothing (measured in 0.20), so ids are per model, not dataset indices.
-        self._model.update_frame_pose(self._model_frames, o3c.Tensor(base))
-        self._model.synthesize_model_frame(
-            self._raycast, 1000.0, cfg.depth_min, cfg.depth_max, cfg.trunc_voxel_multiplier,
-            cfg.method == "hybrid",
-        )
         fitness, dense_pose = 0.0, None
         try:
-            result = self._model.track_frame_to_model(
-                self._frame, self._raycast, 1000.0, cfg.depth_max, cfg.odometry_distance, self._method
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                self._source, self._reference, self._K,
+                o3c.Tensor(np.linalg.inv(self._reference_pose) @ base),
+                1000.0, cfg.depth_max, self._criteria, self._method,
             )
             fitness = float(result.fitness)
-            dense_pose = base @ result.transformation.cpu().numpy()
+            dense_pose = self._reference_pose @ result.transformation.cpu().numpy()
         except RuntimeError as exc:  # Open3D raises on a singular system (no overlap)
             log.debug("frame %d: dense tracking failed: %s", frame.index, exc)
 
         pose, status = None, "lost"
         log.debug("frame %d: fitness %.2f, %d feature inliers, guess %s", frame.index, fitness, inliers,
                   guess is not None)
-        if dense_pose is not None and fitness >= cfg.min_fitness and self._plausible(dense_pose, dt):
-            agrees = guess is None or self._agrees(dense_pose, base)
-            if agrees:
-                pose, status = dense_pose, ("dense" if guess is not None else "dense_only")
+        if dense_pose is not None and fitness >= cfg.min_fitness:
+            candidate, kind = dense_pose, ("dense" if guess is not None else "dense_only")
+            if self._weak is not None:
+                # The reference pins some directions only weakly (the dense step may slide
+                # freely along them): those come from the guess, or nothing does.
+                if guess is None:
+                    candidate = None
+                    log.info("frame %d: the dense step is ill-conditioned (a single plane?) and "
+                             "there is no feature guess", frame.index)
+                else:
+                    inverse_reference = np.linalg.inv(self._reference_pose)
+                    candidate = self._reference_pose @ remap_weak_directions(
+                        inverse_reference @ dense_pose, inverse_reference @ base, self._weak
+                    )
+                    kind = "degenerate"
+            if (candidate is not None and self._plausible(candidate, dt)
+                    and (guess is None or self._agrees(candidate, base))):
+                pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
         if pose is None:
             return self._lost_step(frame, features, dt, fitness, inliers)
         self._lost = 0
         motion = np.linalg.inv(self._previous_pose) @ pose
-        self._integrate(pose)
         self._remember(frame, features, pose, motion)
         return TrackStep(frame.index, pose, status, self.segment, fitness, inliers)
 
     def _no_depth_step(self, frame: Frame, features: Optional[_FeatureFrame]) -> TrackStep:
         """Too little depth to fuse or to anchor anything: localise by features if possible."""
-        if self._model is not None:
+        if self._grid is not None:
             guess, inliers = self._feature_guess(features)
             dt = max(frame.timestamp - self._previous_timestamp, 1e-6)
             if guess is not None and self._plausible(self._previous_pose @ guess, dt):
@@ -291,21 +443,36 @@ class Tracker:
         """T_prev_cur from PnP on the previous frame's back-projected features, or None."""
         cfg = self.config
         previous = self._previous
-        if current is None or previous is None or current.descriptors is None or previous.descriptors is None:
+        if current is None or previous is None or len(previous.keypoints) < cfg.pnp_min_inliers:
             return None, 0
-        if len(current.descriptors) < cfg.pnp_min_inliers or len(previous.descriptors) < 2:
+        if previous.gray is not None and current.gray is not None:
+            start = previous.keypoints.astype(np.float32).reshape(-1, 1, 2)
+            end, found, _ = cv2.calcOpticalFlowPyrLK(
+                previous.gray, current.gray, start, None, winSize=(21, 21), maxLevel=3,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
+            )
+            found = found.reshape(-1).astype(bool)
+            prev_uv = previous.keypoints[found].astype(np.float64)
+            cur_uv = end.reshape(-1, 2)[found].astype(np.float64)
+        else:
+            if current.descriptors is None or previous.descriptors is None:
+                return None, 0
+            if len(current.descriptors) < cfg.pnp_min_inliers or len(previous.descriptors) < 2:
+                return None, 0
+            matches = self._matcher.knnMatch(current.descriptors, previous.descriptors, k=2)
+            pairs = [
+                (m[0].queryIdx, m[0].trainIdx)
+                for m in matches
+                if len(m) == 2 and m[0].distance < cfg.ratio_test * m[1].distance
+            ]
+            if len(pairs) < cfg.pnp_min_inliers:
+                return None, 0
+            q_idx, t_idx = np.array(pairs).T
+            prev_uv, cur_uv = previous.keypoints[t_idx], current.keypoints[q_idx]
+        if len(prev_uv) < cfg.pnp_min_inliers:
             return None, 0
-        matches = self._matcher.knnMatch(current.descriptors, previous.descriptors, k=2)
-        pairs = [
-            (m[0].queryIdx, m[0].trainIdx)
-            for m in matches
-            if len(m) == 2 and m[0].distance < cfg.ratio_test * m[1].distance
-        ]
-        if len(pairs) < cfg.pnp_min_inliers:
-            return None, 0
-        q_idx, t_idx = np.array(pairs).T
-        points3d, mask = backproject(previous.keypoints[t_idx], previous.depth, self.intrinsics)
-        points2d = current.keypoints[q_idx][mask]
+        points3d, mask = backproject(prev_uv, previous.depth, self.intrinsics)
+        points2d = cur_uv[mask]
         if len(points3d) < cfg.pnp_min_inliers:
             return None, 0
         K = self.intrinsics.matrix
@@ -346,7 +513,6 @@ class Tracker:
         self._last_keyframe_index = frame.index
         return keyframe
 
-
 @dataclass(frozen=True)
 class KeyframeLink:
     """The tracked relative pose between consecutive keyframes i < j (T_ij = inv(T_i) @ T_j).
@@ -380,6 +546,7 @@ class TrackingOutput:
     counts: dict[str, int] = field(default_factory=dict)
     segments: int = 1
     seconds: float = 0.0
+    references: int = 0
 
     @property
     def lost_frames(self) -> int:
@@ -417,8 +584,9 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False) -> Tr
     statuses: list[str] = []
     frame_keyframe = np.full(n, -1, dtype=int)
     keyframes: list[Keyframe] = []
+    frames = prefetched(dataset, config.prefetch)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for k, frame in enumerate(tqdm(dataset, total=n, desc="tracking", unit="frame", disable=not progress)):
+        for k, frame in enumerate(tqdm(frames, total=n, desc="tracking", unit="frame", disable=not progress)):
             step = tracker.track(frame)
             poses[k] = step.pose
             statuses.append(step.status)
@@ -446,4 +614,5 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False) -> Tr
         counts=dict(tracker.counts),
         segments=tracker.segment + 1,
         seconds=time.perf_counter() - start,
+        references=tracker.references,
     )

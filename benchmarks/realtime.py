@@ -1,0 +1,141 @@
+"""Real-time figures of the whole run, as ratios to bare Open3D odometry measured in the same run.
+
+The reference: Open3D's tensor frame-to-frame point-to-plane RGB-D odometry
+(``t.pipelines.odometry.rgbd_odometry_multi_scale``, 640x480, default iterations 10/5/3,
+Open3D's default threads) over the tum_fr1_rpy frames, decoded into memory first. Machines
+here differ up to 5x in speed, so every speed is printed as frames/s and as a ratio to it.
+
+Then each dataset runs as ``slam-app process DATASET -o OUT --no-progress [--set ...]`` in a
+fresh process, timed from start to exit (imports, mesh and every output included); its
+metrics.json gives the stage speeds, the ATE (final and tracking-only) and the peak memory.
+
+    python benchmarks/realtime.py                      # fr1_rpy (loops on and off), room, office
+    python benchmarks/realtime.py --full-office        # + the full office walk, tracking only
+    python benchmarks/realtime.py ../shared/data/tum_fr1_rpy --set tracking.voxel_size=0.02
+
+Datasets are folders or ``synth:SCENE[:FRAMES[:SENSOR]]`` (rendered at 640x480 into
+``--synth-dir``, reused when already there). Prints one table; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import REPO_ROOT, data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+
+
+def reference_frames_per_second(folder: Path, repeats: int = 2) -> float:
+    """Bare Open3D frame-to-frame point-to-plane odometry over ``folder``'s frames (preloaded),
+    640x480, default iterations; the best of ``repeats`` passes."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from slam.config import DatasetConfig
+    from slam.io import open_dataset
+
+    dataset = open_dataset(folder, DatasetConfig())
+    K = o3c.Tensor(dataset.intrinsics.matrix, o3c.float64)
+    images = []
+    for frame in dataset:
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.clip(frame.depth * 1000.0, 0, 65535).astype(np.uint16)))
+        colour = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb)))
+        images.append(o3d.t.geometry.RGBDImage(colour, depth))
+    method = o3d.t.pipelines.odometry.Method.PointToPlane
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for source, target in zip(images[1:], images):
+            o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                source, target, K, o3c.Tensor(np.eye(4)), 1000.0, 3.0,
+                [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], method,
+            )
+        best = max(best, (len(images) - 1) / (time.perf_counter() - start))
+    return best
+
+
+def _process(path: Path, out: Path, overrides: list[str]) -> tuple[float, dict]:
+    command = ["slam-app", "process", str(path), "-o", str(out), "--no-progress"]
+    for item in overrides:
+        command += ["--set", item]
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+    return wall, json.loads((out / "metrics.json").read_text())
+
+
+def _commit() -> str:
+    try:
+        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return head + (" (modified)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="*", help="folders or synth:SCENE[:FRAMES[:SENSOR]]")
+    parser.add_argument("--set", action="append", default=[], help="config override for every run")
+    parser.add_argument("--synth-dir", type=Path, default=None, help="where rendered datasets are kept")
+    parser.add_argument("--full-office", action="store_true",
+                        help="also the full office walk (1538 frames), tracking only")
+    args = parser.parse_args()
+
+    rpy = data_dir() / "tum_fr1_rpy"
+    runs: list[tuple[str, list[str]]] = []
+    if args.datasets:
+        runs = [(d, []) for d in args.datasets]
+    else:
+        runs = [(str(rpy), []), (str(rpy), ["loops.mode=none"]), ("synth:room:300", []), ("synth:office:300", [])]
+    if args.full_office:
+        runs.append(("synth:office:1538", ["loops.mode=none"]))
+    synth_dir = args.synth_dir or Path(tempfile.mkdtemp(prefix="slam-realtime-synth-"))
+    work = Path(tempfile.mkdtemp(prefix="slam-realtime-"))
+
+    print(machine_line(), flush=True)
+    print(f"# commit {_commit()}", flush=True)
+    reference = reference_frames_per_second(rpy)
+    print(f"# reference: bare Open3D frame-to-frame point-to-plane odometry, 640x480, tum_fr1_rpy "
+          f"preloaded: {reference:.1f} frames/s", flush=True)
+    header = ["dataset", "config", "frames", "whole process frames/s", "x ref", "tracking frames/s", "x ref",
+              "fusion frames/s", "other stages (s)", "ATE RMSE (m)", "tracking-only ATE (m)", "lost",
+              "degenerate", "peak RSS (MB)"]
+    rows = []
+    for n, (spec, extra) in enumerate(runs):
+        path = render_synthetic(spec, synth_dir) if parse_synthetic(spec) else Path(spec)
+        name = spec if parse_synthetic(spec) else path.name
+        overrides = [*extra, *args.set]
+        print(f"# running {name} {' '.join(overrides)} ...", flush=True)
+        try:
+            wall, m = _process(path, work / f"run{n}", overrides)
+        except RuntimeError as exc:
+            rows.append([name, " ".join(overrides) or "default", f"FAILED: {exc}", *[None] * (len(header) - 3)])
+            continue
+        frames = m["dataset"]["frames"]
+        fps = m["frames_per_second"]
+        times = m["time_s"]
+        other = sum(v for k, v in times.items() if k not in ("tracking", "fusion", "total"))
+        rows.append([
+            name, " ".join(overrides) or "default", frames, frames / wall, frames / wall / reference,
+            fps["tracking"], fps["tracking"] / reference, fps.get("fusion"), other,
+            m.get("ate", {}).get("rmse"), m.get("ate_tracking_only", {}).get("rmse"),
+            m["tracking"]["lost_frames"], m["tracking"]["statuses"].get("degenerate", 0), m["peak_rss_mb"],
+        ])
+        print(format_table(header, rows[-1:]), flush=True)
+    print()
+    print(format_table(header, rows))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
