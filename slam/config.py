@@ -65,10 +65,15 @@ class TrackingConfig(_Closed):
     scale: float = Field(0.5, gt=0, le=1, description="image scale used for tracking (0.5: 640x480 -> 320x240)")
     method: Literal["point_to_plane", "hybrid"] = Field("point_to_plane", description="dense refinement loss")
     voxel_size: float = Field(0.01, gt=0, description="voxel of the local tracking model (m)")
+    block_resolution: int = Field(
+        8, ge=4, le=32,
+        description="voxels per block edge of the tracking model (8: blocks hug the surface's "
+                    "truncation band; at 16 a frame's integration took twice as long)",
+    )
     block_count: int = Field(
-        2000, gt=0,
+        16000, gt=0,
         description="voxel blocks first allocated for the tracking model (it grows as needed; "
-                    "each block of 16^3 voxels holds 32 KiB, 80 KiB with hybrid's colour)",
+                    "a block holds block_resolution^3 x 8 bytes, 4 KiB at 8, x 20 with hybrid's colour)",
     )
     depth_min: float = Field(0.1, ge=0, description="nearest depth used (m)")
     depth_max: float = Field(4.0, gt=0, description="farthest depth used (m)")
@@ -110,6 +115,11 @@ class TrackingConfig(_Closed):
         description="frames are tracked against a raycast of the tracking model taken at the "
                     "last keyframe; it is renewed (the frame fused, the model raycast) at every "
                     "keyframe and after this many frames",
+    )
+    model_frames: int = Field(
+        0, ge=0,
+        description="keep the tracking model local: rebuilt from the last this many reference "
+                    "frames once it holds twice as many (0: one model for the whole segment)",
     )
     prefetch: int = Field(8, ge=0, description="frames decoded ahead of tracking on a second thread (0: none)")
     keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
@@ -199,11 +209,15 @@ class MappingConfig(_Closed):
     """How frames are fused into the TSDF map and the mesh extracted."""
 
     voxel_size: float = Field(0.01, gt=0, description="TSDF voxel edge (m)")
-    block_resolution: int = Field(16, ge=4, le=32, description="voxels per block edge")
+    block_resolution: int = Field(
+        8, ge=4, le=32,
+        description="voxels per block edge (8: blocks hug the truncation band around the surface; "
+                    "measured on tum_fr1_rpy, 16 took twice as long to integrate a frame)",
+    )
     block_count: int = Field(
-        2000, ge=16,
+        16000, ge=16,
         description="voxel blocks allocated at the start; the hash map grows when needed "
-                    "(each block is block_resolution**3 * 20 bytes, 80 KiB at 16)",
+                    "(each block is block_resolution**3 * 20 bytes, 10 KiB at 8, 80 KiB at 16)",
     )
     depth_min: float = Field(0.1, ge=0, description="nearer depth is ignored (m)")
     depth_max: float = Field(3.0, gt=0, description="farther depth is ignored (m)")

@@ -119,7 +119,7 @@ def test_hash_map_grows_from_a_small_block_count(views: Views):
     assert small.allocated_blocks > 16 and small.active_blocks > 16
     assert small.active_blocks == large.active_blocks
     assert abs(len(small.extract_mesh().vertices) - len(large.extract_mesh().vertices)) <= 10
-    assert small.memory_bytes == small.allocated_blocks * 16**3 * 20
+    assert small.memory_bytes == small.allocated_blocks * MappingConfig().block_resolution**3 * 20
 
 
 def test_integrate_every_scale_and_missing_poses(views: Views):

@@ -74,6 +74,14 @@ def test_synthetic_room_end_to_end(room, tmp_path):
     assert metrics["ate"]["rmse"] < 0.05
     assert metrics["tracking"]["lost_frames"] == 0
     assert "tracking" in metrics["time_s"] and "fusion" in metrics["time_s"]
+    # Frames/s of every stage: the sequence's frames over that stage's seconds.
+    stages = set(metrics["time_s"]) - {"total"}
+    assert set(metrics["frames_per_second"]) == stages | {"end_to_end"}
+    for stage in stages:
+        seconds = metrics["time_s"][stage]
+        if seconds >= 0.1:  # time_s is rounded to ms
+            assert metrics["frames_per_second"][stage] == pytest.approx(45 / seconds, rel=2e-2)
+    assert "frames/s per stage: tracking" in (tmp_path / "run" / "run.log").read_text()
     assert metrics["versions"]["open3d"] == o3d.__version__
     assert "Keyframe" not in (tmp_path / "run" / "run.log").read_text()  # a log, not a dump
     assert "tracked 45 frames" in (tmp_path / "run" / "run.log").read_text()

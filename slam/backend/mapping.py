@@ -7,9 +7,12 @@ Open3D 0.20 on the CPU, measured on this machine:
   than it holds), so ``block_count`` is only the initial size. Open3D zero-fills the whole block
   buffer on allocation: each block costs ``block_resolution**3 * 20`` bytes (float32 tsdf,
   weight and RGB), 80 KiB at resolution 16, so 20000 preallocated blocks are 1.6 GB of RSS
-  before the first frame. The default starts at 2000 blocks (160 MB) and lets the map grow; a
-  doubling stalls the frame that triggers it (measured: 0.5 s for 420 -> 840 blocks, 1-2.5 s
-  for 2000 -> 4000, 7.7 s for 8000 -> 16000), so size it up for big scenes at 1 cm;
+  before the first frame. Blocks of 8^3 (10 KiB) hug the truncation band around the surface:
+  the same scene needs about half the voxels, and a frame integrates in half the time
+  (measured on tum_fr1_rpy at 320x240: 48 ms against 92 ms, one thread). The default starts at
+  16000 such blocks (160 MB) and lets the map grow; a doubling stalls the frame that triggers it
+  (measured at resolution 16: 0.5 s for 420 -> 840 blocks, 1-2.5 s for 2000 -> 4000, 7.7 s for
+  8000 -> 16000), so size it up for big scenes at 1 cm;
 - extraction keeps a voxel only if its fused weight (+1 for each fused frame that saw it within
   the truncation band) is strictly *above* ``weight_threshold`` (measured: one fused frame meshes
   at 0.99 and is empty at 1.0). Open3D's default 3.0 therefore needs 4 views of a surface: a few

@@ -206,6 +206,8 @@ class Tracker:
         self._weak: Optional[np.ndarray] = None  # projector onto the reference's weak directions
         self._since_reference = 0
         self.references = 0
+        self._recent: list = []  # (depth, colour, pose) of the last model_frames references
+        self._model_count = 0
         self._source: Optional[o3d.t.geometry.RGBDImage] = None
         self._previous: Optional[_FeatureFrame] = None
         self._previous_pose = np.eye(4)
@@ -280,27 +282,48 @@ class Tracker:
             attr_names=names,
             attr_dtypes=(o3c.float32,) * len(names),
             attr_channels=((1), (1), (3)) if colour else ((1), (1)),
-            voxel_size=cfg.voxel_size, block_resolution=16, block_count=cfg.block_count,
+            voxel_size=cfg.voxel_size, block_resolution=cfg.block_resolution, block_count=cfg.block_count,
             device=self._device,
         )
 
-    def _renew_reference(self, pose: np.ndarray) -> None:
-        """Fuse the current frame into the tracking model at ``pose`` and raycast the model
-        there: the reference the next frames are tracked against."""
+    def _fuse_into_model(self, depth, colour, pose: np.ndarray):
+        """Integrate one frame into the tracking model; returns its frustum's block coordinates."""
         cfg = self.config
-        assert self._grid is not None and self._source is not None
+        assert self._grid is not None
         extrinsic = o3c.Tensor(np.linalg.inv(pose))
-        depth, colour = self._source.depth, self._source.color
         blocks = self._grid.compute_unique_block_coordinates(
             depth, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
         )
-        hybrid = cfg.method == "hybrid"
-        if hybrid:
+        if cfg.method == "hybrid":
             self._grid.integrate(blocks, depth, colour, self._K, extrinsic, 1000.0, cfg.depth_max,
                                  cfg.trunc_voxel_multiplier)
         else:
             self._grid.integrate(blocks, depth, self._K, extrinsic, 1000.0, cfg.depth_max,
                                  cfg.trunc_voxel_multiplier)
+        return blocks
+
+    def _renew_reference(self, pose: np.ndarray) -> None:
+        """Fuse the current frame into the tracking model at ``pose`` and raycast the model
+        there: the reference the next frames are tracked against.
+
+        With ``model_frames`` N > 0 the model is local: once it holds 2N reference frames it is
+        rebuilt from the last N, so surfaces fused long ago (at poses that have drifted since)
+        cannot pull the tracker towards them."""
+        cfg = self.config
+        assert self._grid is not None and self._source is not None
+        depth, colour = self._source.depth, self._source.color
+        if cfg.model_frames:
+            self._recent.append((depth, colour, pose.copy()))
+            del self._recent[: -cfg.model_frames]
+            self._model_count += 1
+            if self._model_count > 2 * cfg.model_frames:
+                self._new_model()
+                for old_depth, old_colour, old_pose in self._recent[:-1]:
+                    self._fuse_into_model(old_depth, old_colour, old_pose)
+                self._model_count = len(self._recent)
+        blocks = self._fuse_into_model(depth, colour, pose)
+        extrinsic = o3c.Tensor(np.linalg.inv(pose))
+        hybrid = cfg.method == "hybrid"
         k = self.intrinsics
         cast = self._grid.ray_cast(
             blocks, self._K, extrinsic, k.width, k.height, ["depth", "color"] if hybrid else ["depth"],
@@ -329,6 +352,7 @@ class Tracker:
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
         self._new_model()
+        self._recent, self._model_count = [], 0
         self._renew_reference(pose)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
