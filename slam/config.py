@@ -217,7 +217,7 @@ class MappingConfig(_Closed):
     block_count: int = Field(
         16000, ge=16,
         description="voxel blocks allocated at the start; the hash map grows when needed "
-                    "(each block is block_resolution**3 * 20 bytes, 10 KiB at 8, 80 KiB at 16)",
+                    "(each block is block_resolution**3 * 12 bytes, 6 KiB at 8, 48 KiB at 16)",
     )
     depth_min: float = Field(0.1, ge=0, description="nearer depth is ignored (m)")
     depth_max: float = Field(3.0, gt=0, description="farther depth is ignored (m)")

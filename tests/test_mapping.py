@@ -119,7 +119,8 @@ def test_hash_map_grows_from_a_small_block_count(views: Views):
     assert small.allocated_blocks > 16 and small.active_blocks > 16
     assert small.active_blocks == large.active_blocks
     assert abs(len(small.extract_mesh().vertices) - len(large.extract_mesh().vertices)) <= 10
-    assert small.memory_bytes == small.allocated_blocks * MappingConfig().block_resolution**3 * 20
+    # float32 tsdf, uint16 weight, uint16 RGB: 12 bytes a voxel
+    assert small.memory_bytes == small.allocated_blocks * MappingConfig().block_resolution**3 * 12
 
 
 def test_integrate_every_scale_and_missing_poses(views: Views):
@@ -156,3 +157,13 @@ def test_write_mesh_gives_a_ply_open3d_reads(views: Views, tmp_path: Path):
     np.testing.assert_allclose(np.asarray(back.vertex_colors), np.asarray(mesh.vertex_colors), atol=1 / 255)
     with pytest.raises(ValueError):
         tsdf.write_mesh(tmp_path / "mesh.obj")
+
+
+def test_release_frees_the_grid_after_extraction(views: Views):
+    tsdf = fuse(views.frames(), views.intrinsics, config())
+    mesh = tsdf.extract_mesh()
+    before = tsdf.allocated_blocks
+    tsdf.release()
+    assert tsdf.allocated_blocks < before and tsdf.frames_integrated == 0
+    assert len(tsdf.extract_mesh().vertices) == 0
+    assert len(mesh.vertices) > 1000  # the extracted mesh outlives the grid

@@ -5,12 +5,14 @@ Open3D 0.20 on the CPU, measured on this machine:
   fed uint16 millimetre depth (depth_scale 1000) and uint8 colour;
 - the voxel-block hash map grows by itself (its capacity doubles when a frame needs more blocks
   than it holds), so ``block_count`` is only the initial size. Open3D zero-fills the whole block
-  buffer on allocation: each block costs ``block_resolution**3 * 20`` bytes (float32 tsdf,
-  weight and RGB), 80 KiB at resolution 16, so 20000 preallocated blocks are 1.6 GB of RSS
-  before the first frame. Blocks of 8^3 (10 KiB) hug the truncation band around the surface:
+  buffer on allocation: each block costs ``block_resolution**3 * 12`` bytes (float32 tsdf,
+  uint16 weight, uint16 RGB as in Open3D's own examples; float32 throughout took 20 bytes, and
+  the same mesh: measured on 300 office frames, 188 MB against 312 MB of blocks), 48 KiB at
+  resolution 16, so 20000 preallocated blocks are ~1 GB of RSS before the first frame.
+  Blocks of 8^3 (6 KiB) hug the truncation band around the surface:
   the same scene needs about half the voxels, and a frame integrates in half the time
   (measured on tum_fr1_rpy at 320x240: 48 ms against 92 ms, one thread). The default starts at
-  16000 such blocks (160 MB) and lets the map grow; a doubling stalls the frame that triggers it
+  16000 such blocks (96 MB) and lets the map grow; a doubling stalls the frame that triggers it
   (measured at resolution 16: 0.5 s for 420 -> 840 blocks, 1-2.5 s for 2000 -> 4000, 7.7 s for
   8000 -> 16000), so size it up for big scenes at 1 cm;
 - extraction keeps a voxel only if its fused weight (+1 for each fused frame that saw it within
@@ -40,7 +42,7 @@ from slam.types import Intrinsics
 log = logging.getLogger(__name__)
 
 # Bytes per voxel of the attributes below: tsdf, weight and 3 colour channels, all float32.
-_BYTES_PER_VOXEL = 4 * (1 + 1 + 3)
+_BYTES_PER_VOXEL = 4 + 2 + 2 * 3
 
 
 
@@ -59,17 +61,20 @@ class TSDFMap:
         self.fusion_intrinsics = intrinsics if self.config.scale == 1.0 else intrinsics.scaled(self.config.scale)
         self._device = o3c.Device("CPU:0")
         self._K = o3c.Tensor(self.fusion_intrinsics.matrix, o3c.float64)
-        self._grid = o3d.t.geometry.VoxelBlockGrid(
+        self._grid = self._new_grid(self.config.block_count)
+        self._frames = 0
+        self._seconds = 0.0
+
+    def _new_grid(self, block_count: int) -> o3d.t.geometry.VoxelBlockGrid:
+        return o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
-            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
             attr_channels=((1), (1), (3)),
             voxel_size=self.config.voxel_size,
             block_resolution=self.config.block_resolution,
-            block_count=self.config.block_count,
+            block_count=block_count,
             device=self._device,
         )
-        self._frames = 0
-        self._seconds = 0.0
 
     # -- state ---------------------------------------------------------------------------------
     @property
@@ -94,7 +99,7 @@ class TSDFMap:
 
     @property
     def memory_bytes(self) -> int:
-        """Estimated bytes of the voxel buffers (allocated blocks x voxels x 20 bytes); the hash
+        """Estimated bytes of the voxel buffers (allocated blocks x voxels x 12 bytes); the hash
         table itself adds a little."""
         return self.allocated_blocks * self.config.block_resolution**3 * _BYTES_PER_VOXEL
 
@@ -151,8 +156,15 @@ class TSDFMap:
         if len(mesh.vertices) and not mesh.has_vertex_normals():
             mesh.compute_vertex_normals()
         if mesh.has_vertex_colors():  # interpolation overshoots 1.0 by rounding; PLY would warn
-            mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0))
+            colours = np.asarray(mesh.vertex_colors)  # a view: clipped in place, no copy
+            np.clip(colours, 0.0, 1.0, out=colours)
         return mesh
+
+    def release(self) -> None:
+        """Free the voxel buffers (after the last extraction): a mesh of a large scene is written
+        without the grid beside it. The map is empty afterwards."""
+        self._grid = self._new_grid(16)
+        self._frames = 0
 
     def extract_point_cloud(self) -> o3d.geometry.PointCloud:
         """Surface points of the zero level set (legacy PointCloud, colours in [0, 1], normals)."""
