@@ -408,9 +408,7 @@ def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutpu
                                         disable=not progress)):
             tsdf.integrate(frame.rgb, frame.depth, frame_poses[k])
         path = out_dir / "mesh.ply"
-        mesh = tsdf.extract_mesh()
-        tsdf.release()  # the grid is not needed to write the mesh: peak memory is one of the two
-        tsdf.write_mesh(path, mesh)
+        mesh = tsdf.write_mesh(path)
     finally:
         if config.deterministic:
             o3d.utility.set_max_threads(1)

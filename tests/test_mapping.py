@@ -158,12 +158,3 @@ def test_write_mesh_gives_a_ply_open3d_reads(views: Views, tmp_path: Path):
     with pytest.raises(ValueError):
         tsdf.write_mesh(tmp_path / "mesh.obj")
 
-
-def test_release_frees_the_grid_after_extraction(views: Views):
-    tsdf = fuse(views.frames(), views.intrinsics, config())
-    mesh = tsdf.extract_mesh()
-    before = tsdf.allocated_blocks
-    tsdf.release()
-    assert tsdf.allocated_blocks < before and tsdf.frames_integrated == 0
-    assert len(tsdf.extract_mesh().vertices) == 0
-    assert len(mesh.vertices) > 1000  # the extracted mesh outlives the grid

@@ -160,12 +160,6 @@ class TSDFMap:
             np.clip(colours, 0.0, 1.0, out=colours)
         return mesh
 
-    def release(self) -> None:
-        """Free the voxel buffers (after the last extraction): a mesh of a large scene is written
-        without the grid beside it. The map is empty afterwards."""
-        self._grid = self._new_grid(16)
-        self._frames = 0
-
     def extract_point_cloud(self) -> o3d.geometry.PointCloud:
         """Surface points of the zero level set (legacy PointCloud, colours in [0, 1], normals)."""
         if self._frames == 0:
