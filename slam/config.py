@@ -86,13 +86,17 @@ class TrackingConfig(_Closed):
     guess: Literal["optical_flow", "sift"] = Field(
         "optical_flow",
         description="motion guess before the dense step: corners of the previous frame followed "
-                    "by pyramidal Lucas-Kanade flow, or SIFT matches; then PnP with RANSAC on "
-                    "the previous frame's depth",
+                    "by pyramidal Lucas-Kanade flow (SIFT matches where the flow finds no pose), "
+                    "or SIFT matches alone; then PnP with RANSAC on the previous frame's depth",
     )
     features: int = Field(
         300, ge=0,
-        description="corners (optical_flow) or SIFT keypoints (sift) per frame for the motion "
-                    "guess; 0 disables it",
+        description="corners per frame for the optical flow (guess: optical_flow); 0 disables "
+                    "the motion guess altogether",
+    )
+    sift_features: int = Field(
+        800, ge=1, description="SIFT keypoints per frame where SIFT is used (guess: sift, or the "
+                               "fallback when the optical flow finds no pose)",
     )
     ratio_test: float = Field(0.8, gt=0, le=1)
     pnp_reprojection_px: float = Field(2.0, gt=0)
@@ -103,10 +107,13 @@ class TrackingConfig(_Closed):
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
     min_conditioning: float = Field(
-        0.02, ge=0, lt=1,
-        description="a direction of the dense step whose point-to-plane information is below "
-                    "this fraction of the strongest (a single wall, a floor) is taken from the "
-                    "feature guess instead (status 'degenerate'), or the frame is lost without one",
+        0.005, ge=0, lt=1,
+        description="a translation the reference's surfaces pin with less than this fraction of "
+                    "the strongest point-to-plane information (eigenvalues of sum n n^T, normals "
+                    "over 8 pixels: a single wall, a floor, a corridor) is taken from the feature "
+                    "guess instead (status 'degenerate'), or the frame is lost without one. "
+                    "Measured: a textured wall alone with 2 mm noise 0.0003-0.0044, the "
+                    "low-texture tum_fr3_cabinet 0.011 and up, tum_fr1_rpy's desk 0.013 and up",
     )
     min_valid_depth: float = Field(0.05, ge=0, le=1, description="frames with less valid depth (fraction of pixels) are not fused")
     max_lost_frames: int = Field(5, ge=0, description="consecutive failed frames before a new segment starts")

@@ -70,10 +70,10 @@ class TrackStep:
 
 @dataclass
 class _FeatureFrame:
-    keypoints: np.ndarray  # (N, 2) pixel coordinates at tracking scale
-    descriptors: Optional[np.ndarray]  # SIFT descriptors, or None for optical flow
+    gray: np.ndarray
     depth: np.ndarray
-    gray: Optional[np.ndarray] = None  # the image the optical flow starts from
+    corners: Optional[np.ndarray] = None  # (N, 2) start points of the optical flow
+    sift: Optional[tuple[np.ndarray, Optional[np.ndarray]]] = None  # (uv (N, 2), descriptors), lazily
 
 
 def rotation_angle_deg(rotation: np.ndarray) -> float:
@@ -117,22 +117,23 @@ def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.nd
     return J.T @ J
 
 
-def weak_direction_projector(information: np.ndarray, lever_m: float, min_ratio: float) -> Optional[np.ndarray]:
-    """Projector (6x6, on (rotation vector, translation)) onto the directions whose information
-    is below ``min_ratio`` of the strongest, or None when there is none.
-
-    Rotations are weighed as the displacement they cause at ``lever_m`` (the scene's depth) so
-    that radians and metres compare."""
-    S = np.diag([lever_m] * 3 + [1.0] * 3)
-    S_inv = np.linalg.inv(S)
-    scaled = S_inv @ information @ S_inv
-    values, vectors = np.linalg.eigh(0.5 * (scaled + scaled.T))
+def weak_direction_projector(information: np.ndarray, min_ratio: float) -> Optional[np.ndarray]:
+    """Projector (6x6, on (rotation vector, translation)) onto the translations whose
+    point-to-plane information (the translation block, sum of n n^T) is below ``min_ratio`` of
+    the strongest, and onto the rotations, or None when no translation is weak: a single plane
+    leaves its two in-plane slides (and the turn about its normal, which the translation block
+    does not show: so the rotation too comes from the guess once the surfaces are degenerate),
+    a corridor (two parallel walls and a floor) the slide along it."""
+    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
     if values[-1] <= 0:
         return np.eye(6)
     weak = vectors[:, values < min_ratio * values[-1]]
     if weak.shape[1] == 0:
         return None
-    return S_inv @ weak @ weak.T @ S
+    projector = np.zeros((6, 6))
+    projector[:3, :3] = np.eye(3)
+    projector[3:, 3:] = weak @ weak.T
+    return projector
 
 
 def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.ndarray) -> np.ndarray:
@@ -147,15 +148,16 @@ def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.nd
     return correction @ dense
 
 
-def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4,
+def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4, span: int = 8,
                     max_jump: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Points (N, 3) and unit normals (N, 3), camera frame, on a ``step``-pixel grid of a depth
-    image (metres, 0 = none): normals from the cross product of central differences, where the
-    four neighbours are valid and within ``max_jump`` of the centre."""
+    image (metres, 0 = none): normals from the cross product of central differences ``span``
+    pixels wide (wide enough that sensor noise does not invent tilts), where the four
+    neighbours are valid and within ``max_jump`` of the centre."""
     h, w = depth_m.shape
     k = intrinsics
-    rows = np.arange(step, h - step, step)
-    cols = np.arange(step, w - step, step)
+    rows = np.arange(span, h - span, step)
+    cols = np.arange(span, w - span, step)
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
 
     def points(r, c):
@@ -163,8 +165,8 @@ def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4,
         return np.stack([(c - k.cx) * z / k.fx, (r - k.cy) * z / k.fy, z], axis=-1)
 
     p = points(rr, cc)
-    right, left = points(rr, cc + step), points(rr, cc - step)
-    down, up = points(rr + step, cc), points(rr - step, cc)
+    right, left = points(rr, cc + span), points(rr, cc - span)
+    down, up = points(rr + span, cc), points(rr - span, cc)
     z = p[..., 2]
     ok = z > 0
     for q in (right, left, down, up):
@@ -197,8 +199,9 @@ class Tracker:
         }[config.method]
         self._criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n))
                           for n in config.odometry_iterations]
-        self._sift = (cv2.SIFT_create(nfeatures=config.features)
-                      if config.features and config.guess == "sift" else None)
+        # SIFT is the guess (guess: sift) or the fallback where the flow finds no pose (a
+        # jump too wide for it: sparse keyframes, a dropped frame).
+        self._sift = cv2.SIFT_create(nfeatures=max(config.features, config.sift_features))
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
         self._grid: Optional[o3d.t.geometry.VoxelBlockGrid] = None
         self._reference: Optional[o3d.t.geometry.RGBDImage] = None
@@ -256,16 +259,21 @@ class Tracker:
         cfg = self.config
         if not cfg.features:
             return None
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        if cfg.guess == "sift":
-            keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        features = _FeatureFrame(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), depth)
+        if cfg.guess == "optical_flow":
+            # Corners only where there is depth: the flow's start points are back-projected.
+            corners = cv2.goodFeaturesToTrack(features.gray, cfg.features, 0.01, 7,
+                                              mask=(depth > 0).astype(np.uint8))
+            features.corners = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
+        return features
+
+    def _sift_of(self, features: _FeatureFrame) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """SIFT keypoints (N, 2) and descriptors of a frame, computed once, when first asked."""
+        if features.sift is None:
+            keypoints, descriptors = self._sift.detectAndCompute(features.gray, None)
             uv = np.array([kp.pt for kp in keypoints], dtype=np.float64).reshape(-1, 2)
-            return _FeatureFrame(uv, descriptors, depth)
-        # Corners only where there is depth: the flow's start points are back-projected.
-        mask = (depth > 0).astype(np.uint8)
-        corners = cv2.goodFeaturesToTrack(gray, cfg.features, 0.01, 7, mask=mask)
-        uv = np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2)
-        return _FeatureFrame(uv, None, depth, gray)
+            features.sift = (uv, descriptors)
+        return features.sift
 
     def _set_input(self, rgb: np.ndarray, depth: np.ndarray) -> None:
         depth_mm = np.clip(depth * 1000.0, 0, 65535).astype(np.uint16)
@@ -322,6 +330,13 @@ class Tracker:
                     self._fuse_into_model(old_depth, old_colour, old_pose)
                 self._model_count = len(self._recent)
         blocks = self._fuse_into_model(depth, colour, pose)
+        self._cast_reference(pose, blocks, colour)
+        self.references += 1
+
+    def _cast_reference(self, pose: np.ndarray, blocks, colour) -> None:
+        """Raycast the tracking model at ``pose`` within ``blocks``: the new reference, with the
+        projector onto its weak point-to-plane directions."""
+        cfg = self.config
         extrinsic = o3c.Tensor(np.linalg.inv(pose))
         hybrid = cfg.method == "hybrid"
         k = self.intrinsics
@@ -339,14 +354,12 @@ class Tracker:
         self._reference = o3d.t.geometry.RGBDImage(model_colour, o3d.t.geometry.Image(model_depth))
         self._reference_pose = pose.copy()
         self._since_reference = 0
-        self.references += 1
         depth_m = model_depth.numpy()[..., 0] / 1000.0 if model_depth.ndim == 3 else model_depth.numpy() / 1000.0
         points, normals = surface_samples(depth_m, k)
         if len(points) < 6:
             self._weak = np.eye(6)
         else:
-            lever = float(np.median(points[:, 2]))
-            self._weak = weak_direction_projector(point_to_plane_information(points, normals), lever,
+            self._weak = weak_direction_projector(point_to_plane_information(points, normals),
                                                   cfg.min_conditioning)
 
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
@@ -372,17 +385,22 @@ class Tracker:
             dt = 1.0 / self.rate_hz
         guess, inliers = self._feature_guess(features)
         base = self._previous_pose @ (guess if guess is not None else self._velocity_for(dt))
-        fitness, dense_pose = 0.0, None
-        try:
-            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                self._source, self._reference, self._K,
-                o3c.Tensor(np.linalg.inv(self._reference_pose) @ base),
-                1000.0, cfg.depth_max, self._criteria, self._method,
+        fitness, dense_pose = self._dense(frame, base)
+        if dense_pose is None or fitness < cfg.min_fitness:
+            # Too little overlap with the reference (a wide jump): raycast the model at the
+            # guess instead, as a frame-to-model tracker does every frame, and try once more.
+            assert self._grid is not None and self._source is not None
+            blocks = self._grid.compute_unique_block_coordinates(
+                self._source.depth, self._K, o3c.Tensor(np.linalg.inv(base)), 1000.0, cfg.depth_max,
+                cfg.trunc_voxel_multiplier,
             )
-            fitness = float(result.fitness)
-            dense_pose = self._reference_pose @ result.transformation.cpu().numpy()
-        except RuntimeError as exc:  # Open3D raises on a singular system (no overlap)
-            log.debug("frame %d: dense tracking failed: %s", frame.index, exc)
+            weak = self._weak
+            self._cast_reference(base, blocks, self._source.color)
+            if self._weak is None:
+                # The same surfaces seen from a guessed pose pin nothing more (the cast's edges
+                # only seem to): a weak reference stays weak.
+                self._weak = weak
+            fitness, dense_pose = self._dense(frame, base)
 
         pose, status = None, "lost"
         log.debug("frame %d: fitness %.2f, %d feature inliers, guess %s", frame.index, fitness, inliers,
@@ -413,6 +431,20 @@ class Tracker:
         motion = np.linalg.inv(self._previous_pose) @ pose
         self._remember(frame, features, pose, motion)
         return TrackStep(frame.index, pose, status, self.segment, fitness, inliers)
+
+    def _dense(self, frame: Frame, base: np.ndarray) -> tuple[float, Optional[np.ndarray]]:
+        """Dense refinement of ``base`` (T_world_cam) against the reference: (fitness, pose)."""
+        cfg = self.config
+        try:
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                self._source, self._reference, self._K,
+                o3c.Tensor(np.linalg.inv(self._reference_pose) @ base),
+                1000.0, cfg.depth_max, self._criteria, self._method,
+            )
+        except RuntimeError as exc:  # Open3D raises on a singular system (no overlap)
+            log.debug("frame %d: dense tracking failed: %s", frame.index, exc)
+            return 0.0, None
+        return float(result.fitness), self._reference_pose @ result.transformation.cpu().numpy()
 
     def _no_depth_step(self, frame: Frame, features: Optional[_FeatureFrame]) -> TrackStep:
         """Too little depth to fuse or to anchor anything: localise by features if possible."""
@@ -464,35 +496,55 @@ class Tracker:
         return speed <= self.config.max_speed and turn <= self.config.max_angular_speed
 
     def _feature_guess(self, current: Optional[_FeatureFrame]) -> tuple[Optional[np.ndarray], int]:
-        """T_prev_cur from PnP on the previous frame's back-projected features, or None."""
-        cfg = self.config
+        """T_prev_cur from PnP on the previous frame's back-projected features, or None: optical
+        flow first (guess: optical_flow), SIFT matches where it finds no pose."""
         previous = self._previous
-        if current is None or previous is None or len(previous.keypoints) < cfg.pnp_min_inliers:
+        if current is None or previous is None:
             return None, 0
-        if previous.gray is not None and current.gray is not None:
-            start = previous.keypoints.astype(np.float32).reshape(-1, 1, 2)
-            end, found, _ = cv2.calcOpticalFlowPyrLK(
-                previous.gray, current.gray, start, None, winSize=(21, 21), maxLevel=3,
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
-            )
-            found = found.reshape(-1).astype(bool)
-            prev_uv = previous.keypoints[found].astype(np.float64)
-            cur_uv = end.reshape(-1, 2)[found].astype(np.float64)
-        else:
-            if current.descriptors is None or previous.descriptors is None:
-                return None, 0
-            if len(current.descriptors) < cfg.pnp_min_inliers or len(previous.descriptors) < 2:
-                return None, 0
-            matches = self._matcher.knnMatch(current.descriptors, previous.descriptors, k=2)
-            pairs = [
-                (m[0].queryIdx, m[0].trainIdx)
-                for m in matches
-                if len(m) == 2 and m[0].distance < cfg.ratio_test * m[1].distance
-            ]
-            if len(pairs) < cfg.pnp_min_inliers:
-                return None, 0
-            q_idx, t_idx = np.array(pairs).T
-            prev_uv, cur_uv = previous.keypoints[t_idx], current.keypoints[q_idx]
+        inliers = 0
+        if previous.corners is not None:
+            guess, inliers = self._pnp(previous, *self._flow(previous, current))
+            if guess is not None:
+                return guess, inliers
+        guess, sift_inliers = self._pnp(previous, *self._sift_matches(previous, current))
+        return guess, max(inliers, sift_inliers)
+
+    def _flow(self, previous: _FeatureFrame, current: _FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (previous, current) of the previous frame's corners followed by pyramidal
+        Lucas-Kanade flow."""
+        if len(previous.corners) == 0:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        start = previous.corners.astype(np.float32).reshape(-1, 1, 2)
+        end, found, _ = cv2.calcOpticalFlowPyrLK(
+            previous.gray, current.gray, start, None, winSize=(21, 21), maxLevel=3,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
+        )
+        found = found.reshape(-1).astype(bool)
+        return previous.corners[found].astype(np.float64), end.reshape(-1, 2)[found].astype(np.float64)
+
+    def _sift_matches(self, previous: _FeatureFrame, current: _FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (previous, current) of ratio-test SIFT matches."""
+        cfg = self.config
+        none = np.zeros((0, 2)), np.zeros((0, 2))
+        prev_uv, prev_desc = self._sift_of(previous)
+        cur_uv, cur_desc = self._sift_of(current)
+        if cur_desc is None or prev_desc is None or len(cur_desc) < cfg.pnp_min_inliers or len(prev_desc) < 2:
+            return none
+        matches = self._matcher.knnMatch(cur_desc, prev_desc, k=2)
+        pairs = [
+            (m[0].queryIdx, m[0].trainIdx)
+            for m in matches
+            if len(m) == 2 and m[0].distance < cfg.ratio_test * m[1].distance
+        ]
+        if len(pairs) < cfg.pnp_min_inliers:
+            return none
+        q_idx, t_idx = np.array(pairs).T
+        return prev_uv[t_idx], cur_uv[q_idx]
+
+    def _pnp(self, previous: _FeatureFrame, prev_uv: np.ndarray, cur_uv: np.ndarray) -> tuple[Optional[np.ndarray], int]:
+        """T_prev_cur from PnP RANSAC on ``prev_uv`` back-projected with the previous depth and
+        seen at ``cur_uv``, or None."""
+        cfg = self.config
         if len(prev_uv) < cfg.pnp_min_inliers:
             return None, 0
         points3d, mask = backproject(prev_uv, previous.depth, self.intrinsics)
