@@ -22,8 +22,10 @@ from slam.synth import render_dataset
 
 FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size=0.02"]
 # A 1.5 s clip has no real loop; a 0.3 s temporal window lets the detectors propose nearby
-# keyframes, so detection, verification and optimisation all have work to do.
-NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3"]
+# keyframes (one every 5 frames at least), so detection, verification and optimisation all
+# have work to do.
+NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3",
+        "tracking.keyframe_max_gap=5"]
 REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "accepted", "pruned", "inconsistent",
             "time_s"}
 

@@ -179,9 +179,10 @@ def test_interrupt_during_fusion_keeps_finished_outputs(room, tmp_path, monkeypa
 
 def test_verified_loops_enter_the_pose_graph(room, tmp_path):
     # A 1.5 s clip has no real loop; a 0.3 s temporal window lets retrieval propose nearby
-    # keyframes, which is enough to exercise describe -> detect -> verify -> optimise.
+    # keyframes (one every 5 frames at least), which is enough to exercise describe -> detect ->
+    # verify -> optimise.
     result = _run(room, tmp_path / "run", "loops.mode=retrieval", "loops.retrieval.temporal_window_s=0.3",
-                  "verify.max_candidates=4")
+                  "verify.max_candidates=4", "tracking.keyframe_max_gap=5")
     loops = result.metrics["loops"]
     assert loops["mode"] == "retrieval" and loops["candidates"] >= 1
     assert loops["verified"] + sum(loops["rejections"].values()) == min(4, loops["candidates"])
