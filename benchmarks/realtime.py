@@ -93,11 +93,10 @@ def main() -> None:
     args = parser.parse_args()
 
     rpy = data_dir() / "tum_fr1_rpy"
-    runs: list[tuple[str, list[str]]] = []
-    if args.datasets:
-        runs = [(d, []) for d in args.datasets]
-    else:
-        runs = [(str(rpy), []), (str(rpy), ["loops.mode=none"]), ("synth:room:300", []), ("synth:office:300", [])]
+    runs: list[tuple[str, list[str]]] = (
+        [(d, []) for d in args.datasets] if args.datasets
+        else [(str(rpy), []), (str(rpy), ["loops.mode=none"]), ("synth:room:300", []), ("synth:office:300", [])]
+    )
     if args.full_office:
         runs.append(("synth:office:1538", ["loops.mode=none"]))
     synth_dir = args.synth_dir or Path(tempfile.mkdtemp(prefix="slam-realtime-synth-"))

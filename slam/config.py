@@ -123,11 +123,6 @@ class TrackingConfig(_Closed):
                     "last keyframe; it is renewed (the frame fused, the model raycast) at every "
                     "keyframe and after this many frames",
     )
-    model_frames: int = Field(
-        0, ge=0,
-        description="keep the tracking model local: rebuilt from the last this many reference "
-                    "frames once it holds twice as many (0: one model for the whole segment)",
-    )
     prefetch: int = Field(8, ge=0, description="frames decoded ahead of tracking on a second thread (0: none)")
     keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
     keyframe_rotation: float = Field(10.0, gt=0, description="... or this much rotation (deg)")

@@ -163,9 +163,10 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
     tracking = track_dataset(dataset, config.tracking, progress=progress)
     timings["tracking"] = tracking.seconds
     log.info(
-        "tracked %d frames in %.1f s (%.1f frames/s): %d keyframes, %d segment(s), statuses %s",
+        "tracked %d frames in %.1f s (%.1f frames/s): %d keyframes, %d references, %d segment(s), "
+        "statuses %s",
         len(tracking.statuses), tracking.seconds, len(tracking.statuses) / max(tracking.seconds, 1e-9),
-        len(tracking.keyframes), tracking.segments, tracking.counts,
+        len(tracking.keyframes), tracking.references, tracking.segments, tracking.counts,
     )
     if tracking.lost_frames:
         log.warning("%d frame(s) could not be tracked; their poses are predictions", tracking.lost_frames)
@@ -469,7 +470,8 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
     metrics: dict = {
         "dataset": {"path": str(Path(dataset.root).resolve()), "layout": dataset.layout, "frames": n,
                     "rate_hz": dataset.rate_hz},
-        "tracking": {"keyframes": len(tracking.keyframes), "segments": tracking.segments,
+        "tracking": {"keyframes": len(tracking.keyframes), "references": tracking.references,
+                     "segments": tracking.segments,
                      "statuses": tracking.counts, "lost_frames": tracking.lost_frames},
         "time_s": {**{k: round(v, 3) for k, v in timings.items()}, "total": round(total, 3)},
         # Frames of the sequence per second of each stage, and of the whole run.

@@ -73,6 +73,8 @@ def test_synthetic_room_end_to_end(room, tmp_path):
     metrics = _check_outputs(result, 45)
     assert metrics["ate"]["rmse"] < 0.05
     assert metrics["tracking"]["lost_frames"] == 0
+    # Every keyframe renews the tracking reference, and not every frame does.
+    assert metrics["tracking"]["keyframes"] <= metrics["tracking"]["references"] < 45
     assert "tracking" in metrics["time_s"] and "fusion" in metrics["time_s"]
     # Frames/s of every stage: the sequence's frames over that stage's seconds.
     stages = set(metrics["time_s"]) - {"total"}

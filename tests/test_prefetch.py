@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 
@@ -44,10 +43,11 @@ def test_stopping_early_stops_the_reader():
             produced.append(i)
             yield i
 
-    for item in prefetched(produce(), depth=2):
+    items = prefetched(produce(), depth=2)
+    for item in items:
         if item == 3:
             break
-    time.sleep(0.3)
+    items.close()  # what the interpreter does when the loop's generator goes away
     # The reader ran at most the queue's depth (plus the item it was holding) past the consumer.
     assert len(produced) <= 3 + 1 + 2 + 1
     assert not any(t.name == "frame-reader" and t.is_alive() for t in threading.enumerate())

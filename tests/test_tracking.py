@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import cv2
-
 import numpy as np
 import pytest
 
@@ -219,7 +218,7 @@ def test_degenerate_directions_of_a_plane_and_of_a_corner():
     assert weak_direction_projector(info, 0.01) is None
 
 
-def test_two_runs_give_the_same_trajectory(rpy60, rpy60_tracked):
+def test_two_runs_give_the_same_trajectory(rpy60):
     from slam.config import SlamConfig
     from slam.pipeline import prepare
 

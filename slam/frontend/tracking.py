@@ -10,11 +10,12 @@ Per frame (online):
    keyframe. The model is fused and raycast only when the reference is renewed (at every
    keyframe and every ``reference_max_gap`` frames), not at every frame: that was 70 % of the
    time per frame (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread);
-3. a degeneracy check: the point-to-plane information of the reference (its points and
-   normals) is split into directions; those carrying less than ``min_conditioning`` of the
-   strongest (the two in-plane translations and the turn about the normal in front of a single
-   wall) are taken from the feature guess (status "degenerate": the remapping of Zhang & Singh,
-   ICRA 2016). Without a guess such a frame is *lost*, never silently slid along the wall;
+3. a degeneracy check, once per reference: the translations its surfaces pin with less than
+   ``min_conditioning`` of the strongest point-to-plane information (sum of n n^T: the two
+   slides in front of a single wall, the one along a corridor) are taken from the feature
+   guess, and with them the rotation, which such surfaces leave free about their normal
+   (status "degenerate": the solution remapping of Zhang & Singh, ICRA 2016). Without a
+   guess such a frame is *lost*, never silently slid along the wall;
 4. a plausibility check: enough fitness, motion within what the frame rate allows, and dense
    refinement agreeing with the feature guess; otherwise the feature guess alone is taken,
    and when neither holds, tracking is *lost*: the step is never chained as identity; a new
@@ -181,7 +182,8 @@ def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4, 
 class Tracker:
     """Online RGB-D tracker; call :meth:`track` with every frame in order."""
 
-    _TRACKED = ("first", "dense", "dense_only", "features", "degenerate", "new_segment")
+    # Statuses whose pose is a measurement of this frame: such a frame may renew the reference.
+    _MEASURED = ("dense", "dense_only", "features", "degenerate")
 
     def __init__(self, intrinsics: Intrinsics, config: TrackingConfig, rate_hz: float) -> None:
         self.config = config
@@ -199,9 +201,13 @@ class Tracker:
         }[config.method]
         self._criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n))
                           for n in config.odometry_iterations]
+        # Open3D's defaults but for the correspondence distance, which the config sets.
+        self._loss = o3d.t.pipelines.odometry.OdometryLossParams(
+            depth_outlier_trunc=config.odometry_distance, depth_huber_delta=0.05, intensity_huber_delta=0.1
+        )
         # SIFT is the guess (guess: sift) or the fallback where the flow finds no pose (a
         # jump too wide for it: sparse keyframes, a dropped frame).
-        self._sift = cv2.SIFT_create(nfeatures=max(config.features, config.sift_features))
+        self._sift = cv2.SIFT_create(nfeatures=config.sift_features)
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
         self._grid: Optional[o3d.t.geometry.VoxelBlockGrid] = None
         self._reference: Optional[o3d.t.geometry.RGBDImage] = None
@@ -209,8 +215,6 @@ class Tracker:
         self._weak: Optional[np.ndarray] = None  # projector onto the reference's weak directions
         self._since_reference = 0
         self.references = 0
-        self._recent: list = []  # (depth, colour, pose) of the last model_frames references
-        self._model_count = 0
         self._source: Optional[o3d.t.geometry.RGBDImage] = None
         self._previous: Optional[_FeatureFrame] = None
         self._previous_pose = np.eye(4)
@@ -240,7 +244,7 @@ class Tracker:
         keyframe = self._maybe_keyframe(frame, step)
         if keyframe is not None:
             step = TrackStep(**{**step.__dict__, "keyframe": keyframe})
-        if step.status in self._TRACKED and step.status not in ("first", "new_segment"):
+        if step.status in self._MEASURED:
             self._since_reference += 1
             if keyframe is not None or self._since_reference >= self.config.reference_max_gap:
                 self._renew_reference(step.pose)
@@ -312,25 +316,10 @@ class Tracker:
 
     def _renew_reference(self, pose: np.ndarray) -> None:
         """Fuse the current frame into the tracking model at ``pose`` and raycast the model
-        there: the reference the next frames are tracked against.
-
-        With ``model_frames`` N > 0 the model is local: once it holds 2N reference frames it is
-        rebuilt from the last N, so surfaces fused long ago (at poses that have drifted since)
-        cannot pull the tracker towards them."""
-        cfg = self.config
+        there: the reference the next frames are tracked against."""
         assert self._grid is not None and self._source is not None
-        depth, colour = self._source.depth, self._source.color
-        if cfg.model_frames:
-            self._recent.append((depth, colour, pose.copy()))
-            del self._recent[: -cfg.model_frames]
-            self._model_count += 1
-            if self._model_count > 2 * cfg.model_frames:
-                self._new_model()
-                for old_depth, old_colour, old_pose in self._recent[:-1]:
-                    self._fuse_into_model(old_depth, old_colour, old_pose)
-                self._model_count = len(self._recent)
-        blocks = self._fuse_into_model(depth, colour, pose)
-        self._cast_reference(pose, blocks, colour)
+        blocks = self._fuse_into_model(self._source.depth, self._source.color, pose)
+        self._cast_reference(pose, blocks, self._source.color)
         self.references += 1
 
     def _cast_reference(self, pose: np.ndarray, blocks, colour) -> None:
@@ -354,7 +343,7 @@ class Tracker:
         self._reference = o3d.t.geometry.RGBDImage(model_colour, o3d.t.geometry.Image(model_depth))
         self._reference_pose = pose.copy()
         self._since_reference = 0
-        depth_m = model_depth.numpy()[..., 0] / 1000.0 if model_depth.ndim == 3 else model_depth.numpy() / 1000.0
+        depth_m = model_depth.numpy().reshape(k.height, k.width) / 1000.0
         points, normals = surface_samples(depth_m, k)
         if len(points) < 6:
             self._weak = np.eye(6)
@@ -365,7 +354,6 @@ class Tracker:
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
         self._new_model()
-        self._recent, self._model_count = [], 0
         self._renew_reference(pose)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
@@ -439,7 +427,7 @@ class Tracker:
             result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
                 self._source, self._reference, self._K,
                 o3c.Tensor(np.linalg.inv(self._reference_pose) @ base),
-                1000.0, cfg.depth_max, self._criteria, self._method,
+                1000.0, cfg.depth_max, self._criteria, self._method, self._loss,
             )
         except RuntimeError as exc:  # Open3D raises on a singular system (no overlap)
             log.debug("frame %d: dense tracking failed: %s", frame.index, exc)
@@ -622,7 +610,7 @@ class TrackingOutput:
     counts: dict[str, int] = field(default_factory=dict)
     segments: int = 1
     seconds: float = 0.0
-    references: int = 0
+    references: int = 0  # how often the tracking model was fused and raycast
 
     @property
     def lost_frames(self) -> int:
