@@ -24,6 +24,9 @@ class DatasetConfig(_Closed):
     """How a dataset folder is read."""
 
     format: str = Field("auto", description="layout name, or 'auto' to guess it from the folder")
+    prefetch: int = Field(
+        8, ge=0, description="frames decoded ahead of tracking and of fusion on a second thread (0: none)"
+    )
     stride: int = Field(1, ge=1, description="keep every n-th frame")
     first: int = Field(0, ge=0, description="first frame index (before the stride)")
     last: Optional[int] = Field(None, ge=0, description="last frame index, inclusive; none = end")
@@ -123,7 +126,6 @@ class TrackingConfig(_Closed):
                     "last keyframe; it is renewed (the frame fused, the model raycast) at every "
                     "keyframe and after this many frames",
     )
-    prefetch: int = Field(8, ge=0, description="frames decoded ahead of tracking on a second thread (0: none)")
     keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
     keyframe_rotation: float = Field(10.0, gt=0, description="... or this much rotation (deg)")
     keyframe_max_gap: int = Field(30, ge=1, description="... or after this many frames")

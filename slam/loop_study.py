@@ -103,7 +103,8 @@ def study_loops(dataset: RGBDDataset, config: SlamConfig, modes: list[str], out_
     if poses == "gt":
         keyframes = keyframes_from_poses(dataset, dataset.frame_poses, config.tracking, progress)
     else:
-        keyframes = track_dataset(dataset, config.tracking, progress=progress).keyframes
+        keyframes = track_dataset(dataset, config.tracking, progress=progress,
+                                  prefetch=config.dataset.prefetch).keyframes
     if len(keyframes) < 3:
         raise SlamError(f"only {len(keyframes)} keyframes: too few to look for loops")
     gt_poses = np.array([dataset.frame_poses[kf.frame_index] for kf in keyframes])

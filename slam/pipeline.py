@@ -160,7 +160,7 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
     """Track ``dataset`` (at least 2 frames, else SlamError); its time goes to timings['tracking']."""
     if len(dataset) < 2:
         raise SlamError(f"{dataset.root}: {len(dataset)} frame(s) selected; tracking needs at least 2")
-    tracking = track_dataset(dataset, config.tracking, progress=progress)
+    tracking = track_dataset(dataset, config.tracking, progress=progress, prefetch=config.dataset.prefetch)
     timings["tracking"] = tracking.seconds
     log.info(
         "tracked %d frames in %.1f s (%.1f frames/s): %d keyframes, %d references, %d segment(s), "
@@ -391,8 +391,8 @@ def _optimise(tracking: TrackingOutput, odometry: list[OdometryEdge], loops: lis
 def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutput, config: SlamConfig,
           out_dir: Path, progress: bool, timings: dict) -> Path:
     """Fuse the tracked frames at their final poses into mesh.ply: frames decoded ahead on a
-    second thread, and Open3D on every core (the trajectory is fixed by now, and integration is
-    per voxel: the surface is the same on any number of threads, only its vertex order may differ)."""
+    second thread, and Open3D on every core (the trajectory is fixed by now; integration of 10
+    tum_fr1_rpy frames gave the same voxels on one and on two threads)."""
     import open3d as o3d
     from tqdm import tqdm
 
@@ -402,7 +402,7 @@ def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutpu
     tsdf = TSDFMap(dataset.intrinsics, config.mapping)
     usable = [k for k, s in enumerate(tracking.statuses) if s not in ("lost", "no_depth")]
     picks = usable[:: config.mapping.integrate_every]
-    frames = prefetched((dataset[k] for k in picks), config.tracking.prefetch)
+    frames = prefetched((dataset[k] for k in picks), config.dataset.prefetch)
     o3d.utility.set_max_threads(os.cpu_count() or 1)
     try:
         for k, frame in zip(picks, tqdm(frames, total=len(picks), desc="fusion", unit="frame",

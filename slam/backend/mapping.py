@@ -61,20 +61,17 @@ class TSDFMap:
         self.fusion_intrinsics = intrinsics if self.config.scale == 1.0 else intrinsics.scaled(self.config.scale)
         self._device = o3c.Device("CPU:0")
         self._K = o3c.Tensor(self.fusion_intrinsics.matrix, o3c.float64)
-        self._grid = self._new_grid(self.config.block_count)
-        self._frames = 0
-        self._seconds = 0.0
-
-    def _new_grid(self, block_count: int) -> o3d.t.geometry.VoxelBlockGrid:
-        return o3d.t.geometry.VoxelBlockGrid(
+        self._grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
             attr_channels=((1), (1), (3)),
             voxel_size=self.config.voxel_size,
             block_resolution=self.config.block_resolution,
-            block_count=block_count,
+            block_count=self.config.block_count,
             device=self._device,
         )
+        self._frames = 0
+        self._seconds = 0.0
 
     # -- state ---------------------------------------------------------------------------------
     @property

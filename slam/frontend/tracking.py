@@ -635,8 +635,9 @@ def keyframe_information(source: Keyframe, target: Keyframe, T_target_source: np
     return info
 
 
-def track_dataset(dataset, config: TrackingConfig, progress: bool = False) -> TrackingOutput:
-    """Track every frame of ``dataset`` (the RGBDDataset contract) and link its keyframes."""
+def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefetch: int = 8) -> TrackingOutput:
+    """Track every frame of ``dataset`` (the RGBDDataset contract) and link its keyframes,
+    with ``prefetch`` frames decoded ahead on a second thread (0: none)."""
     import time
 
     from tqdm import tqdm
@@ -648,7 +649,7 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False) -> Tr
     statuses: list[str] = []
     frame_keyframe = np.full(n, -1, dtype=int)
     keyframes: list[Keyframe] = []
-    frames = prefetched(dataset, config.prefetch)
+    frames = prefetched(dataset, prefetch)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for k, frame in enumerate(tqdm(frames, total=n, desc="tracking", unit="frame", disable=not progress)):
             step = tracker.track(frame)
