@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 import time
 from pathlib import Path
 
@@ -85,3 +86,44 @@ def _cell(value: object) -> str:
             return "nan"
         return f"{value:.3f}" if abs(value) < 100 else f"{value:.0f}"
     return str(value)
+
+
+def reference_frames_per_second(folder: Path, repeats: int = 2) -> float:
+    """Bare Open3D frame-to-frame point-to-plane odometry over ``folder``'s frames (preloaded),
+    640x480, default iterations; the best of ``repeats`` passes."""
+    import numpy as np
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from slam.config import DatasetConfig
+    from slam.io import open_dataset
+
+    dataset = open_dataset(folder, DatasetConfig())
+    K = o3c.Tensor(dataset.intrinsics.matrix, o3c.float64)
+    images = []
+    for frame in dataset:
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.clip(frame.depth * 1000.0, 0, 65535).astype(np.uint16)))
+        colour = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb)))
+        images.append(o3d.t.geometry.RGBDImage(colour, depth))
+    method = o3d.t.pipelines.odometry.Method.PointToPlane
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for source, target in zip(images[1:], images):
+            o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                source, target, K, o3c.Tensor(np.eye(4)), 1000.0, 3.0,
+                [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(n) for n in (10, 5, 3)], method,
+            )
+        best = max(best, (len(images) - 1) / (time.perf_counter() - start))
+    return best
+
+
+def commit() -> str:
+    try:
+        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return head + (" (modified)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"

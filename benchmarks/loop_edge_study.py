@@ -94,7 +94,7 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
     timings: dict = {}
     tracking = _cached_tracking(dataset, config, cache, name, timings)
     descriptors = describe(tracking.keyframes, config, out_dir / "cache", False, timings)
-    verifier = _new_verifier(tracking, config)
+    verifier = _new_verifier(tracking, config, descriptors)
     none = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": "none"})})
     base = close_loops_and_map(dataset, tracking, None, verifier, none, out_dir / "none", False, timings, mesh=False)
     start = time.perf_counter()

@@ -10,7 +10,7 @@ Output folder:
 - ``<mode>/``: a full run folder per mode (trajectory.tum, keyframes.tum, loops.csv,
   pose_graph.json/.g2o, mesh.ply, metrics.json, config.yaml);
 - ``tracking.tum``: the tracked trajectory before any loop closure;
-- ``comparison.json``: mode -> ``ate_rmse``, ``ate_mean``, ``ate_max``, ``candidates``,
+- ``comparison.json``: mode -> ``ate_rmse``, ``ate_mean``, ``ate_max``, ``candidates``, ``tried``,
   ``verified``, ``verified_true``, ``verified_false``, ``accepted``, ``accepted_false``,
   ``pruned``, loop precision / recall, ``time_s`` (the mode's own loop-closure time:
   description + detection + verification + optimisation) and ``stage_s`` (every stage).
@@ -104,9 +104,9 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         descriptors = None
         if any(m != "none" for m in modes):
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared)
-        from slam.frontend.verify import Verifier
+        from slam.frontend.verify import Verifier, local_features_of
 
-        verifier = Verifier(tracking.keyframes, config.verify)
+        verifier = Verifier(tracking.keyframes, config.verify, local_features_of(descriptors))
         gt = _loop_ground_truth(dataset, tracking, config)
 
         rows: dict[str, dict] = {}
@@ -167,6 +167,7 @@ def _row(result: RunResult, metrics: Optional[LoopMetrics], gt, tracking) -> dic
         "ate_max": ate.get("max"),
         "ate_tracking_only": m.get("ate_tracking_only", {}).get("rmse"),
         "candidates": loops.get("candidates", 0),
+        "tried": loops.get("tried", 0),
         "verified": loops.get("verified", 0),
         "verified_true": verified_true,
         "verified_false": loops.get("verified_false"),
@@ -204,7 +205,7 @@ def _fmt(value, digits: int = 4) -> str:
 
 COLUMNS = (  # (header, comparison.json key, decimals)
     ("ATE RMSE (m)", "ate_rmse", 4), ("ATE mean (m)", "ate_mean", 4), ("ATE max (m)", "ate_max", 4),
-    ("candidates", "candidates", 0), ("verified", "verified", 0), ("true", "verified_true", 0),
+    ("candidates", "candidates", 0), ("tried", "tried", 0), ("verified", "verified", 0), ("true", "verified_true", 0),
     ("false", "verified_false", 0), ("inconsistent", "inconsistent", 0), ("kept", "accepted", 0),
     ("false kept", "accepted_false", 0),
     ("loop P", "loop_precision", 2), ("loop R", "loop_recall", 2), ("cand. AP", "candidate_average_precision", 2),
@@ -243,8 +244,9 @@ def _markdown(dataset: RGBDDataset, tracking, rows: dict, table: str, gt, limits
            else "no ground truth: ATE and loop truth not available."),
         "",
         table,
-        "ATE after SE(3) alignment over every frame. *verified*: candidates that passed verification "
-        "(of the best `verify.max_candidates`); *true* / *false*: verified edges within / beyond "
+        "ATE after SE(3) alignment over every frame. *tried*: candidates verified within "
+        "`verify.budget_s` per mode, in `verify.order`; *verified*: those that passed; *true* / *false*: "
+        "verified edges within / beyond "
         f"{limits}° of the ground-truth relative pose; *inconsistent*: verified edges refused before "
         "optimisation (they disagree with the odometry or with the other loops); *kept*: edges "
         "the robust optimiser kept; *loop P*: true / verified; *loop R*: ground-truth loop pairs "

@@ -505,9 +505,16 @@ class VerifyConfig(_Closed):
     gates an edge must pass (:mod:`slam.frontend.verify`)."""
 
     seed: int = Field(0, description="seeds the PnP RANSAC")
+    budget_s: float = Field(
+        30.0, ge=0,
+        description="seconds of verification per loop mode (each pair charged what it cost when verified, "
+                    "features included): candidates are verified in `order` until it is spent, the rest are "
+                    "listed in loops.csv as not verified and the log says so. 0 = no time limit. Where the "
+                    "budget binds, how many are verified depends on the machine's speed: for runs that must "
+                    "repeat exactly on any machine, set 0 and cap by max_candidates",
+    )
     max_candidates: int = Field(
-        40, ge=0, description="verify at most this many candidates, best scores first (ASIFT costs ~1 s "
-                              "per new keyframe); the rest are listed in loops.csv as not verified"
+        0, ge=0, description="verify at most this many candidates (0 = no count limit, only budget_s)"
     )
     suppression_radius: int = Field(
         0, ge=0,
@@ -515,23 +522,39 @@ class VerifyConfig(_Closed):
                     "are both within this many keyframes of an already chosen pair (0 = best by score)",
     )
     order: Literal["score", "per_link"] = Field(
-        "score",
-        description="which candidates use the max_candidates budget: the best by score, or (per_link) "
+        "per_link",
+        description="which candidates use the budget first: the best by score, or (per_link) "
                     "the best pair of every hierarchical sequence-graph link first, then the second of "
                     "each, ... (other modes have no links: score order)",
     )
-    feature: Literal["asift", "rootsift", "sift"] = Field("asift", description="local features matched")
+    feature: Literal["asift", "rootsift", "sift"] = Field(
+        "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"
+    )
     feature_scale: float = Field(1.0, gt=0, le=1, description="detect on the keyframe image scaled by this")
-    max_features: int = Field(4000, ge=0, description="strongest features kept per keyframe (0: all)")
+    max_features: int = Field(1000, ge=0, description="strongest features kept per keyframe (0: all)")
+    fallback: Literal["asift", "none"] = Field(
+        "asift", description="where the first features give too few matches or PnP inliers (a wide "
+                             "baseline), match affine-invariant ones (ASIFT) instead; none: reject"
+    )
+    fallback_scale: float = Field(0.5, gt=0, le=1, description="ASIFT on the keyframe image scaled by this")
+    fallback_max_features: int = Field(
+        2000, ge=0, description="ASIFT features kept per keyframe, the strongest spread over an 8x8 grid (0: all)"
+    )
     ratio_test: float = Field(0.8, gt=0, le=1, description="Lowe's ratio, applied both ways (mutual)")
     pnp_reprojection_px: float = Field(3.0, gt=0, description="RANSAC inlier threshold at keyframe scale")
     min_inliers: int = Field(25, ge=6, description="PnP inliers needed")
     min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="PnP inliers / matches with depth needed")
-    depth_max: float = Field(4.0, gt=0, description="depth used for the ICP clouds (m)")
-    icp_voxel: float = Field(0.01, gt=0, description="ICP point cloud voxel (m)")
+    depth_max: float = Field(4.0, gt=0, description="depth used by the dense ICP (m)")
     icp_max_distance: float = Field(0.02, gt=0, description="ICP correspondence distance (m)")
-    icp_iterations: int = Field(30, ge=1)
-    min_fitness: float = Field(0.25, ge=0, le=1, description="ICP fitness (overlap fraction) needed")
+    icp_iterations: list[int] = Field(
+        [6, 3], min_length=1,
+        description="dense (projective) ICP iterations per image pyramid level, coarsest first",
+    )
+    min_fitness: float = Field(
+        0.2, ge=0, le=1,
+        description="ICP fitness needed: the fraction of the keyframe's depth pixels with a correspondence "
+                    "(projective: ~0.8x the nearest-neighbour fraction of point-cloud ICP, measured on tum_fr1_rpy)",
+    )
     max_rmse: float = Field(0.03, gt=0, description="ICP inlier RMSE allowed (m)")
     max_icp_shift: float = Field(0.15, gt=0, description="ICP may move the PnP pose this far (m)")
     max_icp_turn: float = Field(8.0, gt=0, description="... and turn it this much (deg)")

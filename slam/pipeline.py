@@ -107,7 +107,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         descriptors = None
         if config.loops.mode != "none":
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings)
-        verifier = _new_verifier(tracking, config)
+        verifier = _new_verifier(tracking, config, descriptors)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings)
         result.files = {**files, **result.files}
         return result
@@ -185,10 +185,11 @@ def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: boo
     return descriptors
 
 
-def _new_verifier(tracking: TrackingOutput, config: SlamConfig):
-    from slam.frontend.verify import Verifier
+def _new_verifier(tracking: TrackingOutput, config: SlamConfig, descriptors=None):
+    """The verifier of the keyframes, reusing the description stage's local features."""
+    from slam.frontend.verify import Verifier, local_features_of
 
-    return Verifier(tracking.keyframes, config.verify)
+    return Verifier(tracking.keyframes, config.verify, local_features_of(descriptors))
 
 
 def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,
@@ -208,15 +209,26 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     report["candidates"] = len(detection.candidates)
     report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology
-    chosen = select_for_verification(detection.candidates, config.verify.max_candidates,
-                                     config.verify.suppression_radius, config.verify.order)
+    vcfg = config.verify
+    chosen = select_for_verification(detection.candidates, vcfg.max_candidates or len(detection.candidates),
+                                     vcfg.suppression_radius, vcfg.order)
     injected = _false_candidates(keyframes, chosen, config)
-    chosen = chosen + injected
+    queue = interleave(chosen, injected)  # injected ones spread evenly, so the budget reaches them alike
     report["injected"] = len(injected)
     edges: list[LoopEdge] = []
     rejections: dict[str, int] = {}
-    for candidate in tqdm(chosen, desc="verification", unit="candidate", disable=not progress):
+    chosen, charged = [], 0.0
+    bar = tqdm(queue, desc="verification", unit="candidate", disable=not progress)
+    for candidate in bar:
+        if vcfg.budget_s and charged >= vcfg.budget_s:
+            bar.close()
+            log.warning("loops (%s): verification budget verify.budget_s=%g s spent after %d of %d candidates; "
+                        "the rest are not verified (raise verify.budget_s, or 0 for no limit)",
+                        config.loops.mode, vcfg.budget_s, len(chosen), len(queue))
+            break
+        chosen.append(candidate)
         result = verifier.verify(candidate)
+        charged = verifier.cost([(c.i, c.j) for c in chosen])
         if isinstance(result, LoopEdge):
             edges.append(result)
             report["rows"].append((candidate, "verified", ""))
@@ -225,11 +237,13 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
             rejections[gate] = rejections.get(gate, 0) + 1
             report["rows"].append((candidate, "rejected", result.reason))
     tried = {(c.i, c.j) for c in chosen}
+    limit = f"verify.budget_s={vcfg.budget_s:g} spent" if len(chosen) < len(queue) else \
+        f"beyond verify.max_candidates={vcfg.max_candidates}"
     for candidate in detection.candidates:
         if (candidate.i, candidate.j) not in tried:
-            report["rows"].append((candidate, "not verified",
-                                   f"beyond verify.max_candidates={config.verify.max_candidates}"))
+            report["rows"].append((candidate, "not verified", limit))
     report["verified"] = len(edges)
+    report["tried"] = len(chosen)
     report["rejections"] = rejections
     timings["verification"] = verifier.cost([(c.i, c.j) for c in chosen])
     log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s); detection %.1f s, "
@@ -320,6 +334,22 @@ def select_for_verification(candidates: list, budget: int, radius: int, order: s
         else:
             chosen.append(c)
     return chosen + skipped[: max(budget - len(chosen), 0)]
+
+
+def interleave(items: list, extra: list) -> list:
+    """``items`` with ``extra`` spread evenly among them (the k-th extra after ~(k+1)/(n+1) of
+    the items), both orders kept."""
+    if not extra:
+        return list(items)
+    out, step = [], len(items) / (len(extra) + 1)
+    at = [int(round(step * (k + 1))) for k in range(len(extra))]
+    e = 0
+    for k, item in enumerate(items):
+        while e < len(extra) and at[e] <= k:
+            out.append(extra[e])
+            e += 1
+        out.append(item)
+    return out + extra[e:]
 
 
 def _false_candidates(keyframes, chosen, config: SlamConfig) -> list:

@@ -267,3 +267,53 @@ def test_per_link_order_spreads_the_budget_over_sequence_links():
     # Candidates without a link (other modes) keep the score order.
     plain = [LoopCandidate(k, 100 + k, 1.0 - 0.1 * k) for k in range(5)]
     assert select_for_verification(plain, 3, 0, "per_link") == plain[:3]
+
+
+class _TimedVerifier:
+    """Stands in for the Verifier: every pair costs ``seconds`` (as recorded, not slept) and
+    is rejected; ``cost`` charges what the pairs cost, like the Verifier's."""
+
+    def __init__(self, seconds: dict):
+        self.seconds, self.asked = seconds, []
+
+    def verify(self, candidate):
+        from slam.types import Rejection
+
+        self.asked.append((candidate.i, candidate.j))
+        return Rejection(candidate.i, candidate.j, "matches: 0 < 25", {})
+
+    def cost(self, pairs):
+        return sum(self.seconds[tuple(p)] for p in pairs)
+
+
+def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
+    import slam.frontend.loops as loops_pkg
+    from slam.config import load_config
+    from slam.frontend.loops import DetectionResult
+    from slam.pipeline import find_loops
+    from slam.types import LoopCandidate
+
+    link = {"a": (0, 5), "b": (1, 6)}
+    spec = [("a", 0.9), ("a", 0.8), ("a", 0.7), ("b", 0.6), ("b", 0.5)]
+    candidates = [LoopCandidate(k, 100 + k, score, {"mode": "hierarchical", "sequences": link[name]})
+                  for k, (name, score) in enumerate(spec)]
+    monkeypatch.setattr(loops_pkg, "detect_loops",
+                        lambda mode, kfs, desc, cfg: DetectionResult(mode, candidates, 0.0))
+    keyframes = list(range(200))
+    costs = {(c.i, c.j): 1.0 for c in candidates}
+    # 2.5 s of budget at 1 s a pair: three pairs start (the third ends past the budget), in
+    # per-link order a, b, a; the other two are listed as not verified, and the log says why.
+    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=2.5"])
+    verifier = _TimedVerifier(costs)
+    with caplog.at_level("WARNING", logger="slam"):
+        _, report = find_loops(keyframes, object(), verifier, config, False, {})
+    assert verifier.asked == [(0, 100), (3, 103), (1, 101)]
+    assert report["tried"] == 3 and "verify.budget_s=2.5 s spent after 3 of 5" in caplog.text
+    fates = {(c.i, c.j): (fate, why) for c, fate, why in report["rows"]}
+    assert fates[(2, 102)] == ("not verified", "verify.budget_s=2.5 spent")
+    assert fates[(4, 104)][0] == "not verified"
+    # Score order, and no time limit: everything, best first.
+    verifier = _TimedVerifier(costs)
+    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=0", "verify.order=score"])
+    _, report = find_loops(keyframes, object(), verifier, config, False, {})
+    assert verifier.asked == [(c.i, c.j) for c in candidates] and report["tried"] == 5

@@ -145,3 +145,18 @@ def test_asift_cap_and_downscale(views):
     assert len(uv) == 300 and desc.shape == (300, DESCRIPTOR_DIM)
     h, w = image.shape[:2]
     assert uv[:, 0].max() > w * 0.6 and uv[:, 0].max() <= w - 0.5 and uv[:, 1].max() <= h - 0.5
+
+
+def test_spread_cap_covers_more_of_the_image_than_the_strongest(views):
+    # A cap by response alone can pile into the most textured corner; spread takes the
+    # strongest of every 8x8 cell first. Same count, same detector, more cells occupied.
+    image = views["room"]
+    h, w = image.shape[:2]
+
+    def cells(uv):
+        return len({(int(v * 8 / h), int(u * 8 / w)) for u, v in uv})
+
+    strongest, _ = extract(image, "sift", max_features=40)
+    spread, _ = extract(image, "sift", max_features=40, spread=True)
+    assert len(strongest) == len(spread) == 40
+    assert cells(spread) > cells(strongest) + 5, (cells(spread), cells(strongest))

@@ -61,7 +61,36 @@ def test_rejects_non_overlapping_pair_and_counts_it(verifier):
 def test_features_are_cached_per_keyframe(keyframes, verifier):
     first = verifier.features(keyframes[0])
     assert verifier.features(keyframes[0]) is first
-    assert len(first.keypoints) > 200  # ASIFT on a textured room
+    assert len(first.keypoints) > 200  # RootSIFT on a textured room
+    fallback = verifier.features(keyframes[0], fallback=True)
+    assert verifier.features(keyframes[0], fallback=True) is fallback and fallback is not first
+    assert len(fallback.keypoints) == VerifyConfig().fallback_max_features  # ASIFT, capped
+
+
+def test_affine_features_take_over_where_the_first_ones_fail(keyframes):
+    # Eight RootSIFT features a keyframe cannot give 25 PnP inliers: the ASIFT fallback then
+    # verifies the pair, and says so; without the fallback the pair is refused at matching.
+    starved = VerifyConfig(max_features=8)
+    edge = Verifier(keyframes, starved).verify(LoopCandidate(0, 3, 0.9))
+    assert isinstance(edge, LoopEdge), edge
+    assert edge.stats["features"] == "asift" and edge.stats["inliers"] >= starved.min_inliers
+    truth = np.linalg.inv(keyframes[0].pose) @ keyframes[3].pose
+    assert np.linalg.norm((np.linalg.inv(truth) @ edge.T_ij)[:3, 3]) < 0.02
+    refused = Verifier(keyframes, starved.model_copy(update={"fallback": "none"})).verify(LoopCandidate(0, 3, 0.9))
+    assert isinstance(refused, Rejection) and refused.reason.startswith("matches")
+
+
+def test_the_description_stages_features_are_used_not_recomputed(keyframes):
+    from slam.frontend.features import extract
+
+    given = {k.id: extract(k.rgb, "rootsift", max_features=500) for k in keyframes}
+    verifier = Verifier(keyframes, VerifyConfig(), local_features=given)
+    first = verifier.features(keyframes[0])
+    assert np.array_equal(first.descriptors, given[0][1]) and len(first.keypoints) == len(given[0][0])
+    edge = verifier.verify(LoopCandidate(0, 1, 0.9))
+    assert isinstance(edge, LoopEdge) and edge.stats["features"] == "rootsift"
+    # what the verifier would extract itself (max_features 1000) differs from what it was given
+    assert len(Verifier(keyframes, VerifyConfig()).features(keyframes[0]).keypoints) != len(given[0][0])
 
 
 def test_mutual_ratio_matching():
@@ -105,25 +134,25 @@ def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes)
 
 
 def test_point_to_plane_conditioning_flags_a_single_wall():
-    import open3d as o3d
-
     from slam.frontend.verify import point_to_plane_conditioning
+    from slam.synth import camera_intrinsics
 
-    rng = np.random.default_rng(0)
+    k = camera_intrinsics(160, 120)
+    u, v = np.meshgrid(np.arange(160), np.arange(120))
+    rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones(u.shape)], axis=-1)
 
-    def cloud(planes: int) -> o3d.geometry.PointCloud:
-        parts = []
-        for axis in range(planes):  # points on the planes x=0, y=0, z=0 of a 1 m corner
-            p = rng.uniform(0, 1, (2000, 3))
-            p[:, axis] = 0.0
-            parts.append(p)
-        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(parts)))
-        c.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-        return c
+    def depth(planes) -> np.ndarray:  # depth image of the nearest of the planes n . p = c in front
+        z = np.full(u.shape, np.inf)
+        for n, c in planes:
+            t = c / (rays @ np.asarray(n, float))
+            z = np.where((t > 0) & (t < z), t, z)
+        return np.where(np.isfinite(z), z, 0.0).astype(np.float32)
 
-    wall, corner = cloud(1), cloud(3)
-    assert point_to_plane_conditioning(wall, wall, np.eye(4), 0.02) < 1e-3  # slides along the wall
-    assert point_to_plane_conditioning(corner, corner, np.eye(4), 0.02) > VerifyConfig().min_plane_conditioning * 5
+    wall = depth([((0.1, 0.0, 1.0), 1.5)])
+    # two walls meeting in an edge 1.4 m ahead, and the floor 0.3 m below the camera
+    corner = depth([((1.0, 0.0, 1.0), 1.0), ((-1.0, 0.0, 1.0), 1.0), ((0.0, 1.0, 0.0), 0.3)])
+    assert point_to_plane_conditioning(wall, wall, k, np.eye(4), 0.02) < 1e-3  # slides along the wall
+    assert point_to_plane_conditioning(corner, corner, k, np.eye(4), 0.02) > VerifyConfig().min_plane_conditioning * 2
     far = np.eye(4)
-    far[:3, 3] = 10.0
-    assert point_to_plane_conditioning(corner, corner, far, 0.02) == 0.0  # no correspondence at all
+    far[:3, 3] = [0.0, 0.0, 10.0]
+    assert point_to_plane_conditioning(corner, corner, k, far, 0.02) == 0.0  # no correspondence at all

@@ -49,6 +49,7 @@ def extract(
     max_features: Optional[int] = 1000,
     mask: Optional[np.ndarray] = None,
     scale: float = 1.0,
+    spread: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Detect and describe local features of one image.
 
@@ -57,7 +58,10 @@ def extract(
     the cap applies to the union over all simulated views); None or 0 keeps all;
     mask: HxW, nonzero where features may be detected (None = everywhere);
     scale: detect on the image resized by this factor (0.5 halves width and height; ASIFT at
-    0.5 is ~4x faster), keypoints are mapped back to the input's pixel coordinates.
+    0.5 is ~4x faster), keypoints are mapped back to the input's pixel coordinates;
+    spread: apply the cap over a grid of cells (the strongest of every cell first, then the
+    second of every cell, ...) rather than over the whole image, so that one textured corner
+    does not take the whole budget.
 
     Returns (keypoints (N, 2) float32 pixel coordinates (u, v) in the input image,
     descriptors (N, 128) float32: RootSIFT for ``rootsift``, SIFT for ``sift`` and ``asift``).
@@ -81,7 +85,7 @@ def extract(
         # No per-view cap: every simulated view is a full SIFT run; the union is capped below.
         detector = cv2.AffineFeature.create(cv2.SIFT_create())
     else:
-        detector = cv2.SIFT_create(nfeatures=cap)
+        detector = cv2.SIFT_create(nfeatures=0 if spread else cap)  # spread caps below
     keypoints, descriptors = detector.detectAndCompute(gray, detect_mask)
     if descriptors is None or len(keypoints) == 0:
         return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.float32)
@@ -90,13 +94,30 @@ def extract(
     if cap and len(uv) > cap:
         # SIFT's own cap keeps ties at the threshold, and ASIFT has none: keep the strongest.
         response = np.array([kp.response for kp in keypoints], dtype=np.float64)
-        keep = np.sort(np.argsort(-response, kind="stable")[:cap])
+        order = np.argsort(-response, kind="stable")
+        if spread:
+            order = order[np.argsort(_rank_in_cell(uv[order], gray.shape), kind="stable")]
+        keep = np.sort(order[:cap])
         uv, descriptors = uv[keep], descriptors[keep]
     if scale != 1:
         uv = ((uv + 0.5) / scale - 0.5).astype(np.float32)  # pixel-centre convention
     if kind == "rootsift":
         descriptors = root_sift(descriptors)
     return uv, descriptors
+
+
+def _rank_in_cell(uv: np.ndarray, shape: tuple, cells: int = 8) -> np.ndarray:
+    """Rank of each keypoint (given strongest first) within its cell of a ``cells`` x ``cells``
+    grid over an image of ``shape``: 0 for the first of its cell, 1 for the second, ..."""
+    h, w = shape[:2]
+    cell = (np.minimum((uv[:, 1] * cells / h).astype(int), cells - 1) * cells
+            + np.minimum((uv[:, 0] * cells / w).astype(int), cells - 1))
+    rank = np.zeros(len(uv), int)
+    seen: dict[int, int] = {}
+    for k, c in enumerate(cell.tolist()):
+        rank[k] = seen.get(c, 0)
+        seen[c] = rank[k] + 1
+    return rank
 
 
 def _gray(image: np.ndarray) -> np.ndarray:

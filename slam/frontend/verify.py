@@ -1,24 +1,35 @@
 """Loop verification: a candidate becomes a LoopEdge only after geometry agrees.
 
 For a candidate (i, j):
-1. affine-invariant keypoints (ASIFT: ``cv2.AffineFeature`` over SIFT) of both keyframes,
-   computed once per keyframe and cached — ASIFT costs ~0.3 s at 320x240, so it runs only
-   for keyframes that are loop candidates;
-2. FLANN matching with Lowe's ratio test and a mutual check;
+1. local features of both keyframes: RootSIFT first — the description stage's own (loop
+   detection computes them for every keyframe anyway), else extracted here and cached;
+2. mutual ratio-test matching on one BLAS distance matrix (both directions from one product);
 3. the matched keypoints of i back-projected with i's depth, and PnP with LO-RANSAC
    (pycolmap ``estimate_and_refine_absolute_pose``; COLMAP puts pixel centres at +0.5, so
    the principal point and the points are both shifted by half a pixel);
-4. coloured ICP of the two RGB-D point clouds from the PnP pose (point-to-plane alone slides
-   along walls), and its 6x6 information matrix;
-5. gates: inlier count and ratio, ICP fitness and RMSE, how far ICP moved the PnP pose, and
-   the conditioning of the information matrix (a degenerate view — one wall — is refused);
-6. point-to-plane ICP on depth alone from the coloured result (``refine: depth``, the
-   default): the edge then measures depth geometry, as the odometry does; colour misaligned
-   with depth (two unregistered cameras, or depth stamped ~30 ms late as in TUM fr1) only
-   guides the start. The gap between the two refinements is the cross-check;
-7. the edge's accuracy: the information matrix scaled so that the edge is trusted no further
+4. only where steps 2-3 find too few matches or inliers (a wide baseline: a place seen from
+   another direction), the same with affine-invariant keypoints (ASIFT, ``cv2.AffineFeature``
+   over SIFT) at ``fallback_scale``, capped at ``fallback_max_features`` spread over the image,
+   computed once per keyframe and cached;
+5. dense ICP from the PnP pose, projective data association on the keyframe images (Open3D's
+   multi-scale RGB-D odometry): hybrid colour + depth (photometric terms guide it where
+   point-to-plane alone slides along walls);
+6. gates: inlier count and ratio, ICP fitness (fraction of j's depth pixels with a
+   correspondence) and RMSE, how far ICP moved the PnP pose, and the conditioning of the
+   information matrix (a degenerate view — one wall — is refused);
+7. point-to-plane ICP on depth alone from the hybrid result (``refine: depth``, the default),
+   kept where the surfaces' normals pin the translation: the edge then measures depth
+   geometry, as the odometry does; colour misaligned with depth (two unregistered cameras, or
+   depth stamped ~30 ms late as in TUM fr1) only guides the start. The gap between the two
+   refinements is the cross-check;
+8. the edge's accuracy: the information matrix scaled so that the edge is trusted no further
    than ``edge_sigma_*`` or the cross-check gap, whichever is larger
    (:func:`slam.backend.acceptance.capped_covariance`).
+
+Profiled on tum_fr1_rpy (40 candidates, 30 keyframes at 320x240, one thread): the former
+pipeline — ASIFT for every keyframe, FLANN both ways, coloured then point-to-plane ICP on 1 cm
+voxel clouds — took 1.3 s a candidate, 85 % of it in the two point-cloud ICPs (0.64 + 0.55 s:
+a k-d tree and colour gradients rebuilt for every call, ~30 iterations at 20k points).
 
 The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
 :class:`Rejection` naming the gate that failed; rejections are counted, never silent.
@@ -28,20 +39,19 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import re
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
-import cv2
 import numpy as np
 import open3d as o3d
+import open3d.core as o3c
 import pycolmap
 
 from slam.backend.acceptance import capped_covariance, information_of
 from slam.config import VerifyConfig
 from slam.frontend.features import extract
-from slam.frontend.tracking import backproject, rotation_angle_deg
+from slam.frontend.tracking import backproject, keyframe_information, rotation_angle_deg, surface_samples
 from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
 
 log = logging.getLogger(__name__)
@@ -54,18 +64,32 @@ class _Features:
 
 
 @dataclass
+class _Images:
+    """A keyframe's images as the dense ICP takes them, built once."""
+
+    rgbd: o3d.t.geometry.RGBDImage  # colour uint8, depth uint16 millimetres
+    valid: int  # depth pixels within (0, depth_max)
+
+
+@dataclass
 class Verifier:
-    """Verifies candidates between keyframes; caches features and point clouds per keyframe
-    and the outcome of every pair, so modes compared on the same keyframes verify a pair once.
+    """Verifies candidates between keyframes; caches features and images per keyframe and the
+    outcome of every pair, so modes compared on the same keyframes verify a pair once.
+
+    local_features: optional {keyframe id: (keypoints (N, 2), RootSIFT (N, 128))} computed
+    elsewhere on the same keyframe images (the description stage's, see :func:`local_features_of`);
+    used for the first stage when ``config.feature`` is rootsift at scale 1.
 
     feature_seconds[keyframe id] and pair_seconds[(i, j)] record what the work cost when it was
-    done, so :meth:`cost` can charge a set of pairs what it would cost without the caches.
+    done (the fallback features are charged to their keyframe when first computed), so
+    :meth:`cost` can charge a set of pairs what it would cost without the caches.
     """
 
     keyframes: list[Keyframe]
     config: VerifyConfig
-    _features: dict[int, _Features] = field(default_factory=dict)
-    _clouds: dict[int, o3d.geometry.PointCloud] = field(default_factory=dict)
+    local_features: Optional[dict[int, tuple[np.ndarray, np.ndarray]]] = None
+    _features: dict[tuple[str, int], _Features] = field(default_factory=dict)
+    _images: dict[int, _Images] = field(default_factory=dict)
     _results: dict[tuple[int, int], Union[LoopEdge, Rejection]] = field(default_factory=dict)
     rejections: dict[str, int] = field(default_factory=dict)
     feature_seconds: dict[int, float] = field(default_factory=dict)
@@ -78,9 +102,11 @@ class Verifier:
         if result is None:
             self.features(self.keyframes[i])
             self.features(self.keyframes[j])
+            spent = sum(self.feature_seconds.values())
             start = time.perf_counter()
             result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
-            self.pair_seconds[(i, j)] = time.perf_counter() - start
+            # fallback features computed inside were charged to their keyframes already
+            self.pair_seconds[(i, j)] = time.perf_counter() - start - (sum(self.feature_seconds.values()) - spent)
             self._results[(i, j)] = result
         elif isinstance(result, LoopEdge):
             result = dataclasses.replace(result, score=candidate.score)
@@ -97,28 +123,33 @@ class Verifier:
                 + sum(self.feature_seconds.get(k, 0.0) for k in touched))
 
     # -- steps ----------------------------------------------------------------------------------
-    def features(self, keyframe: Keyframe) -> _Features:
-        cached = self._features.get(keyframe.id)
-        if cached is None:
-            start = time.perf_counter()
-            cfg = self.config
-            rgb = keyframe.rgb
-            if cfg.feature_scale != 1.0:
-                size = (int(round(rgb.shape[1] * cfg.feature_scale)), int(round(rgb.shape[0] * cfg.feature_scale)))
-                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-            uv, desc = extract(rgb, kind=cfg.feature, max_features=cfg.max_features)
-            if cfg.feature_scale != 1.0 and len(uv):
-                uv = (uv + 0.5) / cfg.feature_scale - 0.5
-            cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
-            self._features[keyframe.id] = cached
-            self.feature_seconds[keyframe.id] = time.perf_counter() - start
+    def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
+        """The keyframe's first-stage features (``config.feature``), or with ``fallback`` its
+        ASIFT ones; computed once and cached (their time in feature_seconds)."""
+        cfg = self.config
+        kind = cfg.fallback if fallback else cfg.feature
+        cached = self._features.get((kind, keyframe.id))
+        if cached is not None:
+            return cached
+        start = time.perf_counter()
+        given = self.local_features.get(keyframe.id) if self.local_features else None
+        if not fallback and given is not None and kind == "rootsift" and cfg.feature_scale == 1.0:
+            uv, desc = given
+        else:
+            scale = cfg.fallback_scale if fallback else cfg.feature_scale
+            cap = cfg.fallback_max_features if fallback else cfg.max_features
+            uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback)
+        cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
+        self._features[(kind, keyframe.id)] = cached
+        self.feature_seconds[keyframe.id] = self.feature_seconds.get(keyframe.id, 0.0) + time.perf_counter() - start
         return cached
 
-    def _verify(self, kf_i: Keyframe, kf_j: Keyframe, score: float) -> Union[LoopEdge, Rejection]:
+    def _pnp(self, kf_i: Keyframe, kf_j: Keyframe, fallback: bool) -> Union[tuple[np.ndarray, dict], Rejection]:
+        """PnP from the matched features of one stage: (T_ij, stats) or the Rejection."""
         cfg = self.config
-        fi, fj = self.features(kf_i), self.features(kf_j)
+        fi, fj = self.features(kf_i, fallback), self.features(kf_j, fallback)
         pairs = match_descriptors(fi.descriptors, fj.descriptors, cfg.ratio_test)
-        stats: dict = {"matches": len(pairs)}
+        stats: dict = {"matches": len(pairs), "features": cfg.fallback if fallback else cfg.feature}
         if len(pairs) < cfg.min_inliers:
             return Rejection(kf_i.id, kf_j.id, f"matches: {len(pairs)} < {cfg.min_inliers}", stats)
         points3d, used = backproject(fi.keypoints[pairs[:, 0]], kf_i.depth, kf_i.intrinsics)
@@ -132,53 +163,65 @@ class Verifier:
         stats.update(inliers=inliers, inlier_ratio=inliers / len(points3d))
         if inliers < cfg.min_inliers or inliers / len(points3d) < cfg.min_inlier_ratio:
             return Rejection(kf_i.id, kf_j.id, f"inliers: {inliers} ({inliers / len(points3d):.0%})", stats)
-        T_ij_pnp = np.linalg.inv(T_j_i)
+        return np.linalg.inv(T_j_i), stats
 
-        source, target = self._cloud(kf_j), self._cloud(kf_i)
-        if len(source.points) < 100 or len(target.points) < 100:
+    def _verify(self, kf_i: Keyframe, kf_j: Keyframe, score: float) -> Union[LoopEdge, Rejection]:
+        cfg = self.config
+        found = self._pnp(kf_i, kf_j, fallback=False)
+        if isinstance(found, Rejection) and cfg.fallback not in ("none", cfg.feature):
+            first = found
+            found = self._pnp(kf_i, kf_j, fallback=True)
+            if isinstance(found, Rejection):
+                found.stats["first_stage"] = first.reason
+                return found
+        if isinstance(found, Rejection):
+            return found
+        T_ij_pnp, stats = found
+
+        source, target = self._image(kf_j), self._image(kf_i)
+        if source.valid < 100 or target.valid < 100:
             return Rejection(kf_i.id, kf_j.id, "icp: too little depth", stats)
-        try:
-            icp = self._coloured_icp(source, target, T_ij_pnp)
-        except RuntimeError as exc:
+        icp = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=True)
+        if icp is None:
             # No correspondence within icp_max_distance of the PnP pose: with colour and depth
             # from two unregistered cameras the PnP pose can be a few centimetres off. Depth
-            # alone at a wider distance brings it in, then coloured ICP as usual.
-            try:
-                icp = self._coloured_icp(source, target, self._depth_icp(source, target, T_ij_pnp, widen=4.0))
-                stats["icp_fallback"] = True
-            except RuntimeError:
-                message = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip().splitlines()[0]
-                return Rejection(kf_i.id, kf_j.id, f"icp: {message.split(': ')[-1][:120]}", stats)
-        T_ij = np.asarray(icp.transformation)
+            # alone at a wider distance brings it in, then hybrid as usual.
+            wide = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=False, widen=4.0)
+            icp = None if wide is None else self._dense_icp(source, target, kf_j, wide[0], hybrid=True)
+            if icp is None:
+                return Rejection(kf_i.id, kf_j.id, "icp: no correspondences near the pnp pose", stats)
+            stats["icp_fallback"] = True
+        T_ij, fitness, rmse = icp
         correction = np.linalg.inv(T_ij_pnp) @ T_ij
-        stats.update(fitness=float(icp.fitness), rmse=float(icp.inlier_rmse),
-                     icp_shift_m=float(np.linalg.norm(correction[:3, 3])),
+        stats.update(fitness=fitness, rmse=rmse, icp_shift_m=float(np.linalg.norm(correction[:3, 3])),
                      icp_turn_deg=rotation_angle_deg(correction[:3, :3]))
-        if icp.fitness < cfg.min_fitness:
-            return Rejection(kf_i.id, kf_j.id, f"fitness: {icp.fitness:.2f} < {cfg.min_fitness}", stats)
-        if icp.inlier_rmse > cfg.max_rmse:
-            return Rejection(kf_i.id, kf_j.id, f"rmse: {icp.inlier_rmse:.3f} > {cfg.max_rmse}", stats)
+        if fitness < cfg.min_fitness:
+            return Rejection(kf_i.id, kf_j.id, f"fitness: {fitness:.2f} < {cfg.min_fitness}", stats)
+        if rmse > cfg.max_rmse:
+            return Rejection(kf_i.id, kf_j.id, f"rmse: {rmse:.3f} > {cfg.max_rmse}", stats)
         if stats["icp_shift_m"] > cfg.max_icp_shift or stats["icp_turn_deg"] > cfg.max_icp_turn:
             return Rejection(kf_i.id, kf_j.id, "icp moved the pnp pose: "
                              f"{stats['icp_shift_m']:.3f} m, {stats['icp_turn_deg']:.1f} deg", stats)
-        # Depth alone from the coloured result: the edge then measures the depth geometry, as
-        # the odometry does, and colour misaligned with depth (unregistered cameras, depth
-        # stamped late: TUM fr1's depth is ~30 ms older than its colour) only guides the start.
-        T_depth = self._depth_icp(source, target, T_ij) if (cfg.cross_check or cfg.refine == "depth") else T_ij
+        # Depth alone from the hybrid result: the edge then measures the depth geometry, as the
+        # odometry does, and colour misaligned with depth (unregistered cameras, depth stamped
+        # late: TUM fr1's depth is ~30 ms older than its colour) only guides the start.
+        T_depth = T_ij
+        if cfg.cross_check or cfg.refine == "depth":
+            depth_only = self._dense_icp(source, target, kf_j, T_ij, hybrid=False)
+            T_depth = T_ij if depth_only is None else depth_only[0]
         gap = np.linalg.inv(T_ij) @ T_depth
         stats.update(cross_check_m=float(np.linalg.norm(gap[:3, 3])), cross_check_deg=rotation_angle_deg(gap[:3, :3]))
         if stats["cross_check_m"] > cfg.max_cross_check_m or stats["cross_check_deg"] > cfg.max_cross_check_deg:
-            return Rejection(kf_i.id, kf_j.id, "cross-check: coloured and depth-only ICP disagree by "
+            return Rejection(kf_i.id, kf_j.id, "cross-check: hybrid and depth-only ICP disagree by "
                              f"{stats['cross_check_m']:.3f} m, {stats['cross_check_deg']:.1f} deg", stats)
         if cfg.refine == "depth":
             # Point-to-plane slides along a wall or a corridor: there depth alone cannot fix the
-            # pose and the coloured result stands (the gap still widens its covariance).
-            stats["plane_conditioning"] = point_to_plane_conditioning(source, target, T_depth, cfg.icp_max_distance)
+            # pose and the hybrid result stands (the gap still widens its covariance).
+            stats["plane_conditioning"] = point_to_plane_conditioning(
+                kf_j.depth, kf_i.depth, kf_j.intrinsics, T_depth, cfg.icp_max_distance)
             if stats["plane_conditioning"] >= cfg.min_plane_conditioning:
                 T_ij = T_depth
-        information = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
-            source, target, cfg.icp_max_distance, T_ij
-        )
+        information = keyframe_information(kf_j, kf_i, T_ij, cfg.icp_max_distance, cfg.depth_max)
         eig = np.linalg.eigvalsh(information)
         conditioning = float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
         stats["conditioning"] = conditioning
@@ -192,84 +235,112 @@ class Verifier:
         covariance = capped_covariance(information, sigma_rad, sigma_m)
         return LoopEdge(kf_i.id, kf_j.id, T_ij, information_of(covariance), score, stats)
 
-    def _depth_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                   init: np.ndarray, widen: float = 1.0) -> np.ndarray:
-        """Point-to-plane ICP on depth alone from ``init`` (T_ij, 4x4), with correspondences up to
-        ``widen`` times icp_max_distance: independent of the colour. ``init`` if it fails."""
+    def _dense_icp(self, source: _Images, target: _Images, kf_source: Keyframe, init: np.ndarray,
+                   hybrid: bool, widen: float = 1.0) -> Optional[tuple[np.ndarray, float, float]]:
+        """Open3D's multi-scale RGB-D odometry (projective ICP) of ``source`` onto ``target``
+        from ``init`` (T_target_source), hybrid or point-to-plane, correspondences up to
+        ``widen`` x icp_max_distance: (T, fitness over the source's valid depth pixels, RMSE),
+        None when Open3D finds no correspondences."""
         cfg = self.config
+        odometry = o3d.t.pipelines.odometry
+        method = odometry.Method.Hybrid if hybrid else odometry.Method.PointToPlane
+        distance = cfg.icp_max_distance * widen
         try:
-            result = o3d.pipelines.registration.registration_icp(
-                source, target, cfg.icp_max_distance * widen, init,
-                o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations),
+            result = odometry.rgbd_odometry_multi_scale(
+                source.rgbd, target.rgbd, o3c.Tensor(kf_source.intrinsics.matrix, o3c.float64), o3c.Tensor(init),
+                1000.0, cfg.depth_max, [odometry.OdometryConvergenceCriteria(n) for n in cfg.icp_iterations],
+                method, odometry.OdometryLossParams(distance, distance, 0.1),  # Huber at the cut-off: L2 within it
             )
-        except RuntimeError:
-            return init
-        return np.asarray(result.transformation)
+        except RuntimeError as exc:  # a singular system: no correspondences
+            log.debug("dense icp failed: %s", str(exc).splitlines()[0][:200])
+            return None
+        h, w = kf_source.depth.shape
+        fitness = float(result.fitness) * h * w / max(source.valid, 1)
+        if fitness <= 0:
+            return None
+        return result.transformation.cpu().numpy(), min(fitness, 1.0), float(result.inlier_rmse)
 
-    def _coloured_icp(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                      init: np.ndarray):
-        """Coloured ICP from ``init`` at ``icp_voxel``. (Coarse-to-fine passes at 4x/2x the voxel
-        diverged on the synthetic room's far, noisy depth; PnP already starts within ~1 cm.)"""
-        cfg = self.config
-        return o3d.pipelines.registration.registration_colored_icp(
-            source, target, cfg.icp_max_distance, init,
-            o3d.pipelines.registration.TransformationEstimationForColoredICP(),
-            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations),
-        )
-
-    def _cloud(self, keyframe: Keyframe) -> o3d.geometry.PointCloud:
-        cached = self._clouds.get(keyframe.id)
+    def _image(self, keyframe: Keyframe) -> _Images:
+        cached = self._images.get(keyframe.id)
         if cached is None:
-            start = time.perf_counter()
-            cfg = self.config
-            k = keyframe.intrinsics
-            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(keyframe.rgb)),
-                o3d.geometry.Image(np.ascontiguousarray(keyframe.depth.astype(np.float32))),
-                depth_scale=1.0, depth_trunc=cfg.depth_max, convert_rgb_to_intensity=False,
+            depth = np.where(keyframe.depth < self.config.depth_max, keyframe.depth, 0.0)
+            rgbd = o3d.t.geometry.RGBDImage(
+                o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(keyframe.rgb))),
+                o3d.t.geometry.Image(o3c.Tensor(np.clip(depth * 1000.0, 0, 65535).astype(np.uint16))),
             )
-            camera = o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
-            cloud = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, camera)
-            cloud = cloud.voxel_down_sample(cfg.icp_voxel)
-            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.icp_voxel * 4, max_nn=30))
-            self._clouds[keyframe.id] = cloud
-            cached = cloud
+            cached = _Images(rgbd, int(np.count_nonzero(depth > 0)))
+            self._images[keyframe.id] = cached
         return cached
 
 
-def point_to_plane_conditioning(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                                T: np.ndarray, max_distance: float) -> float:
-    """How well point-to-plane ICP pins the translation of ``source`` (moved by T, 4x4) onto
-    ``target`` (with normals): smallest / largest eigenvalue of ``sum n n^T`` over the
-    correspondences within ``max_distance`` (m). Near 0 on one plane (a wall: the pose slides
-    along it), larger where the normals span all three directions. 0 without correspondences."""
-    from scipy.spatial import cKDTree
+def local_features_of(descriptors: Any) -> Optional[dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """{keyframe id: (keypoints, RootSIFT)} of a KeyframeDescriptors (None passes through)."""
+    if descriptors is None or descriptors.keyframe_ids is None:
+        return None
+    return {int(k): (uv, desc) for k, uv, desc in
+            zip(descriptors.keyframe_ids, descriptors.keypoints, descriptors.local_descriptors)}
 
-    points = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
-    distance, index = cKDTree(np.asarray(target.points)).query(points, distance_upper_bound=max_distance)
-    found = np.isfinite(distance)
+
+def point_to_plane_conditioning(source_depth: np.ndarray, target_depth: np.ndarray, intrinsics,
+                                T: np.ndarray, max_distance: float) -> float:
+    """How well point-to-plane ICP pins the translation of the ``source`` depth image (metres)
+    moved by T (T_target_source, 4x4) onto ``target``'s, both seen through ``intrinsics``:
+    smallest / largest eigenvalue of ``sum n n^T`` over the source's surface samples that land
+    within ``max_distance`` (m) of the target's depth along the ray. Near 0 on one plane (a
+    wall: the pose slides along it), larger where the normals span all three directions;
+    0 with fewer than 10 such samples."""
+    # oblique surfaces (a floor, a side wall) change depth fast: allow 15 cm over the 8 pixels
+    points, normals = surface_samples(source_depth, intrinsics, max_jump=0.15)
+    if len(points) == 0:
+        return 0.0
+    points = points @ T[:3, :3].T + T[:3, 3]
+    normals = normals @ T[:3, :3].T
+    k = intrinsics
+    z = points[:, 2]
+    front = z > 1e-6
+    u = np.full(len(z), -1, int)
+    v = np.full(len(z), -1, int)
+    u[front] = np.round(points[front, 0] * k.fx / z[front] + k.cx).astype(int)
+    v[front] = np.round(points[front, 1] * k.fy / z[front] + k.cy).astype(int)
+    h, w = target_depth.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    found = np.zeros(len(z), bool)
+    d = target_depth[v[inside], u[inside]]
+    found[inside] = (d > 0) & (np.abs(d - z[inside]) < max_distance)
     if found.sum() < 10:
         return 0.0
-    normals = np.asarray(target.normals)[index[found]]
-    eig = np.linalg.eigvalsh(normals.T @ normals)
+    n = normals[found]
+    eig = np.linalg.eigvalsh(n.T @ n)
     return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
 
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
-    """(M, 2) index pairs (into a, into b) that pass Lowe's ratio test both ways (mutual)."""
+    """(M, 2) index pairs (into a, into b) that pass Lowe's ratio test both ways (mutual):
+    both nearest neighbours of every row and column from one distance matrix (one BLAS product;
+    exact, unlike FLANN's approximate search)."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), dtype=int)
-    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-    forward = flann.knnMatch(a, b, k=2)
-    backward = flann.knnMatch(b, a, k=2)
+    a = np.asarray(a, np.float32)
+    b = np.asarray(b, np.float32)
+    d2 = a @ b.T  # squared distances, in place: |a|^2 + |b|^2 - 2 a.b
+    d2 *= -2.0
+    d2 += (a * a).sum(1)[:, None]
+    d2 += (b * b).sum(1)[None, :]
+    r2 = ratio * ratio
 
-    def good(matches):
-        return {m[0].queryIdx: m[0].trainIdx for m in matches if len(m) == 2 and m[0].distance < ratio * m[1].distance}
+    def good(d: np.ndarray, axis: int) -> np.ndarray:  # best index along axis if its ratio test passes, else -1
+        best = np.argmin(d, axis=axis)
+        index = (np.arange(len(best)), best) if axis == 1 else (best, np.arange(len(best)))
+        first = d[index].copy()
+        d[index] = np.inf
+        second = d.min(axis=axis)
+        d[index] = first
+        return np.where(np.maximum(first, 0.0) < r2 * np.maximum(second, 0.0), best, -1)
 
-    ab, ba = good(forward), good(backward)
-    pairs = [(q, t) for q, t in ab.items() if ba.get(t) == q]
-    return np.array(pairs, dtype=int).reshape(-1, 2)
+    ab, ba = good(d2, 1), good(d2, 0)
+    rows = np.flatnonzero(ab >= 0)
+    mutual = ba[ab[rows]] == rows
+    return np.stack([rows[mutual], ab[rows[mutual]]], axis=1).astype(int).reshape(-1, 2)
 
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, keyframe: Keyframe,
