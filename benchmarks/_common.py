@@ -127,3 +127,28 @@ def commit() -> str:
         return head + (" (modified)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def cached_tracking(dataset, config, cache: Path | None, name: str, timings: dict):
+    """The tracking of ``dataset`` under ``config``, pickled in ``cache`` (None: no cache) and
+    reused while the dataset folder, its reading and the tracking config are the same."""
+    import hashlib
+    import pickle
+
+    from slam.pipeline import track
+
+    if cache is None:
+        return track(dataset, config, False, timings)
+    # Only what changes the tracking: the ground-truth time base does not.
+    reading = config.dataset.model_dump_json(exclude={"ground_truth_at", "depth_time_offset"})
+    key = hashlib.sha256((str(Path(dataset.root).resolve()) + reading
+                          + config.tracking.model_dump_json()).encode()).hexdigest()[:16]
+    path = cache / f"{name}-{key}.pkl"
+    if path.is_file():
+        tracking = pickle.loads(path.read_bytes())
+        timings["tracking"] = tracking.seconds
+        return tracking
+    tracking = track(dataset, config, False, timings)
+    cache.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps(tracking))
+    return tracking

@@ -26,14 +26,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
-import pickle
 import time
 from pathlib import Path
 
 import numpy as np
 
-from _common import data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+from _common import cached_tracking, data_dir, format_table, machine_line, parse_synthetic, render_synthetic
 
 DEFAULT = ["tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "synth:room:600", "synth:office:900", "synth:apartment:900"]
 
@@ -87,12 +85,11 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
         describe,
         odometry_drift,
         prepare,
-        track,
     )
 
     prepare(config)
     timings: dict = {}
-    tracking = _cached_tracking(dataset, config, cache, name, timings)
+    tracking = cached_tracking(dataset, config, cache, name, timings)
     descriptors = describe(tracking.keyframes, config, out_dir / "cache", False, timings)
     verifier = _new_verifier(tracking, config, descriptors)
     none = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": "none"})})
@@ -131,26 +128,6 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
            (ate_loops / ate_none) if ate_none and ate_loops is not None else None]
     print(f"# {name}: {len(tracking.keyframes)} keyframes, loops stage {seconds:.1f} s", flush=True)
     return row, rows
-
-
-def _cached_tracking(dataset, config, cache: Path | None, name: str, timings: dict):
-    from slam.pipeline import track
-
-    if cache is None:
-        return track(dataset, config, False, timings)
-    # Only what changes the tracking: the ground-truth time base does not.
-    reading = config.dataset.model_dump_json(exclude={"ground_truth_at", "depth_time_offset"})
-    key = hashlib.sha256((str(Path(dataset.root).resolve()) + reading
-                          + config.tracking.model_dump_json()).encode()).hexdigest()[:16]
-    path = cache / f"{name}-{key}.pkl"
-    if path.is_file():
-        tracking = pickle.loads(path.read_bytes())
-        timings["tracking"] = tracking.seconds
-        return tracking
-    tracking = track(dataset, config, False, timings)
-    cache.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(pickle.dumps(tracking))
-    return tracking
 
 
 def _depth_camera_truth(dataset, tracking) -> dict | None:

@@ -41,7 +41,7 @@ import numpy as np
 from slam import __version__
 from slam.config import SlamConfig, dump_config
 from slam.errors import SlamError
-from slam.eval.loops import LoopMetrics, evaluate_candidates, ground_truth_loops
+from slam.eval.loops import LoopMetrics, bin_label, evaluate_candidates, ground_truth_loops
 from slam.frontend.loops import LOOP_MODES
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
@@ -157,10 +157,12 @@ def _row(result: RunResult, metrics: Optional[LoopMetrics], gt, tracking) -> dic
     ate = m.get("ate", {})
     verified_true = loops.get("verified_true")
     gt_found = None
+    by_angle = None
     if gt is not None:
         found = {(min(e.i, e.j), max(e.i, e.j)) for e in result.loop_edges
                  if (e.i, e.j) in result.kept_loops and _edge_is_true(result, e)}
         gt_found = len(found & gt.pairs)
+        by_angle = edges_by_view_angle(result, gt)
     return {
         "ate_rmse": ate.get("rmse"),
         "ate_mean": ate.get("mean"),
@@ -183,11 +185,34 @@ def _row(result: RunResult, metrics: Optional[LoopMetrics], gt, tracking) -> dic
         "candidate_precision": metrics.precision if metrics else None,
         "candidate_recall": metrics.recall if metrics else None,
         "candidate_average_precision": metrics.average_precision if metrics else None,
+        "edges_by_view_angle": by_angle,
         "time_s": round(own, 3),
         "stage_s": stages,
         "keyframes": len(tracking.keyframes),
         "run_dir": result.out_dir.name,
     }
+
+
+def edges_by_view_angle(result: RunResult, gt) -> dict[str, dict[str, int]]:
+    """Per view-angle bin of ``gt.config.angle_bins`` (the ground-truth angle between the two
+    keyframes' viewing directions): verified edges that are true, false, and true ones kept by
+    the optimiser. Edges between keyframes without ground truth are left out."""
+    counts = {bin_label(lo, hi): {"true": 0, "false": 0, "kept_true": 0} for lo, hi in gt.config.angle_bins}
+    bins = list(gt.config.angle_bins)
+    for edge in result.loop_edges:
+        if not (gt.knows(edge.i) and gt.knows(edge.j)) or (edge.i, edge.j) not in result.edge_errors:
+            continue
+        angle = gt.angle(edge.i, edge.j)
+        if not np.isfinite(angle):
+            continue
+        k = next((n for n, (lo, hi) in enumerate(bins) if lo <= angle < hi), len(bins) - 1)
+        cell = counts[bin_label(*bins[k])]
+        if _edge_is_true(result, edge):
+            cell["true"] += 1
+            cell["kept_true"] += (edge.i, edge.j) in result.kept_loops
+        else:
+            cell["false"] += 1
+    return counts
 
 
 def _edge_is_true(result: RunResult, edge) -> bool:
@@ -266,7 +291,56 @@ def _plots(out_dir: Path, dataset: RGBDDataset, tracking, runs: dict[str, RunRes
     if gt is not None and metrics:
         files["pr"] = plot_pr_curves(metrics, out_dir / "pr_curves.png")
         files["angles"] = plot_view_angle_histogram(metrics, gt, out_dir / "view_angles.png")
+    hierarchical = runs.get("hierarchical")
+    topology = hierarchical.out_dir / "topology.json" if hierarchical else None
+    if topology is not None and topology.is_file():
+        from slam.frontend.loops.hierarchical import plot_topology
+
+        topo = json.loads(topology.read_text())
+        positions = hierarchical.keyframe_trajectory.poses[np.asarray(topo.get("keyframe_ids", []), int), :3, 3]
+        files["topology"] = plot_topology(positions, topo, out_dir / "topology.png")
+    meshes = {mode: run.files["mesh"] for mode, run in runs.items() if run.files.get("mesh")}
+    if meshes:
+        files["meshes"] = plot_mesh_top_views(out_dir / "meshes.png", meshes)
     return files
+
+
+def plot_mesh_top_views(path: Path, meshes: dict[str, Path], max_points: int = 200_000) -> Path:
+    """A top view of each mode's fused mesh (its vertices in their colours, seen along the axis
+    of least spread, nearest the viewer drawn last), side by side on one PNG: where a loop
+    closure doubled or bent a wall, it shows."""
+    import open3d as o3d
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from slam.io.atomic import atomic_path
+
+    fig = Figure(figsize=(4.2 * len(meshes), 4.4), dpi=110)
+    FigureCanvasAgg(fig)
+    for n, (mode, mesh_path) in enumerate(meshes.items(), 1):
+        ax = fig.add_subplot(1, len(meshes), n)
+        mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+        v = np.asarray(mesh.vertices)
+        ax.set_title(f"{mode}: {len(mesh.triangles)} triangles", fontsize=9)
+        ax.set_aspect("equal")
+        if len(v) == 0:
+            ax.text(0.5, 0.5, "empty mesh", ha="center", transform=ax.transAxes)
+            continue
+        colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(v), 3), 0.5)
+        if len(v) > max_points:
+            keep = np.random.default_rng(0).choice(len(v), max_points, replace=False)
+            v, colours = v[keep], colours[keep]
+        up = int(np.argmin(v.std(axis=0)))
+        a, b = [k for k in range(3) if k != up]
+        order = np.argsort(v[:, up])
+        ax.scatter(v[order, a], v[order, b], c=np.clip(colours[order], 0, 1), s=0.3, linewidths=0)
+        ax.set_xlabel(f"{'xyz'[a]} (m)", fontsize=8)
+        ax.set_ylabel(f"{'xyz'[b]} (m)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return Path(path)
 
 
 def plot_trajectories(path: Path, dataset: RGBDDataset, tracking, runs: dict[str, RunResult]) -> Path:
@@ -319,8 +393,11 @@ def write_report(out_dir: Path, dataset: RGBDDataset, tracking, rows: dict, file
     header, body = table_cells(rows)
     body_rows = ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>" for cells in body]
     pictures = []
-    for key, title in (("trajectories", "Trajectories and kept loop edges"), ("pr", "Loop candidates: precision-recall"),
-                       ("angles", "True loops found by view angle")):
+    for key, title in (("trajectories", "Trajectories and kept loop edges"),
+                       ("topology", "Hierarchical topology: clusters (colours), sequence links (red) over the trajectory"),
+                       ("meshes", "Fused meshes, top view"),
+                       ("pr", "Loop candidates: precision-recall"),
+                       ("angles", "True loop candidates by view angle")):
         path = files.get(key)
         if path and Path(path).is_file():
             data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
@@ -331,6 +408,20 @@ def write_report(out_dir: Path, dataset: RGBDDataset, tracking, rows: dict, file
         if topology.is_file():
             pictures.append(f"<p>Topology graph of the {html.escape(mode)} mode: "
                             f"<code>{html.escape(str(topology.relative_to(out_dir)))}</code></p>")
+    angle_table = ""
+    bins = next((list(r["edges_by_view_angle"]) for r in rows.values() if r.get("edges_by_view_angle")), None)
+    if bins:
+        def cell(counts):
+            return f"{counts['true']} / {counts['false']} / {counts['kept_true']}"
+        angle_rows = "".join(
+            f"<tr><td>{html.escape(mode)}</td>"
+            + "".join(f"<td>{cell(r['edges_by_view_angle'][b])}</td>" for b in bins) + "</tr>"
+            for mode, r in rows.items() if r.get("edges_by_view_angle"))
+        angle_table = ("<h2>Verified loop edges by view angle</h2>\n<p>Per bin of the ground-truth angle between "
+                       "the two keyframes' viewing directions: true / false verified edges / true ones kept by the "
+                       "optimiser. 90-180&deg; are places revisited from another, even the opposite, direction.</p>\n"
+                       "<table id=\"angles\"><tr><th>mode</th>"
+                       + "".join(f"<th>{html.escape(b)}&deg;</th>" for b in bins) + f"</tr>{angle_rows}</table>")
     stage_rows = "".join(
         f"<tr><td>{html.escape(mode)}</td>"
         + "".join(f"<td>{row['stage_s'].get(s, 0.0):.2f}</td>" for s in _STAGES) + "</tr>"
@@ -351,7 +442,7 @@ img {{ max-width: 100%; border: 1px solid #ddd; }}
 <h1>Loop-closure modes on {html.escape(Path(dataset.root).name)}</h1>
 <p>{html.escape(str(dataset.root))}: {html.escape(summary)}. Generated by slam-app {__version__}
 on {time.strftime('%Y-%m-%d %H:%M')}.</p>
-<table><tr>{''.join(f'<th>{html.escape(h)}</th>' for h in header)}</tr>
+<table id="comparison"><tr>{''.join(f'<th>{html.escape(h)}</th>' for h in header)}</tr>
 {''.join(body_rows)}
 </table>
 <p>ATE after SE(3) alignment. <i>true</i> / <i>false</i>: verified edges within / beyond
@@ -359,10 +450,21 @@ on {time.strftime('%Y-%m-%d %H:%M')}.</p>
 robust optimiser kept; <i>inconsistent</i>: verified edges refused before optimisation (they disagree with
 the odometry or with the other loops); <i>loop P</i> = true / verified; <i>loop R</i>: ground-truth loop pairs closed by a kept
 true edge; <i>time</i>: the mode's own description, detection, verification and optimisation.</p>
+{angle_table}
 <h2>Time per stage (s)</h2>
-<table><tr><th>mode</th>{''.join(f'<th>{s}</th>' for s in _STAGES)}</tr>{stage_rows}</table>
+<table id="stages"><tr><th>mode</th>{''.join(f'<th>{s}</th>' for s in _STAGES)}</tr>{stage_rows}</table>
 {chr(10).join(pictures)}
 <p>Per-mode run folders (trajectory.tum, mesh.ply, loops.csv, pose_graph.json) are next to this page.</p>
+<p id="check"></p>
+<script>
+// Self-check once everything has loaded: says on the page if a picture did not load.
+window.addEventListener("load", function () {{
+  var images = document.images, broken = 0;
+  for (var k = 0; k < images.length; k++) if (!images[k].complete || images[k].naturalWidth === 0) broken++;
+  document.body.dataset.images = (images.length - broken) + "/" + images.length;
+  if (broken) document.getElementById("check").textContent = broken + " picture(s) failed to load.";
+}});
+</script>
 </body></html>
 """
     return atomic_write_text(out_dir / "report.html", page)

@@ -536,10 +536,20 @@ class VerifyConfig(_Closed):
         "asift", description="where the first features give too few matches or PnP inliers (a wide "
                              "baseline), match affine-invariant ones (ASIFT) instead; none: reject"
     )
-    fallback_scale: float = Field(0.5, gt=0, le=1, description="ASIFT on the keyframe image scaled by this")
-    fallback_max_features: int = Field(
-        2000, ge=0, description="ASIFT features kept per keyframe, the strongest spread over an 8x8 grid (0: all)"
+    fallback_scale: float = Field(
+        1.0, gt=0, le=1,
+        description="ASIFT on the keyframe image scaled by this (0.5 lost every wide-baseline edge of the "
+                    "rendered office at 320x240)",
     )
+    fallback_max_features: int = Field(
+        3000, ge=0, description="ASIFT features kept per keyframe, the strongest spread over an 8x8 grid (0: all)"
+    )
+    fallback_max_tilt: int = Field(
+        2, ge=1, le=6,
+        description="ASIFT's simulated tilts up to sqrt(2)^this: 2 = up to 60 deg off the surface normal "
+                    "(measured on rendered office revisits: as many matches as the paper's 5, at 35 % of the time)",
+    )
+    fallback_rotate_step: float = Field(90.0, gt=0, le=180, description="ASIFT's in-plane rotation step (deg) / tilt")
     ratio_test: float = Field(0.8, gt=0, le=1, description="Lowe's ratio, applied both ways (mutual)")
     pnp_reprojection_px: float = Field(3.0, gt=0, description="RANSAC inlier threshold at keyframe scale")
     min_inliers: int = Field(25, ge=6, description="PnP inliers needed")

@@ -26,6 +26,7 @@ FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size
 # have work to do.
 NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3",
         "tracking.keyframe_max_gap=5"]
+MODES = ["none", "retrieval", "bow", "hierarchical"]
 REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "accepted", "pruned", "inconsistent",
             "time_s"}
 
@@ -41,13 +42,12 @@ def room(tmp_path_factory) -> Path:
 def comparison(room, tmp_path_factory):
     config = load_config(None, [*FAST, *NEAR])
     out = tmp_path_factory.mktemp("compare") / "cmp"
-    return compare_modes(open_dataset(room, config.dataset), config, ["none", "retrieval", "bow"], out,
-                         progress=False, mesh=False)
+    return compare_modes(open_dataset(room, config.dataset), config, MODES, out, progress=False)
 
 
 def test_comparison_json_has_every_mode_and_the_required_keys(comparison):
     data = json.loads((comparison.out_dir / "comparison.json").read_text())
-    assert list(data) == ["none", "retrieval", "bow"]
+    assert list(data) == MODES
     for mode, row in data.items():
         assert REQUIRED <= set(row), mode
         assert row["ate_rmse"] is not None and 0 < row["ate_rmse"] < 0.1
@@ -87,13 +87,15 @@ def test_each_mode_has_a_full_run_folder(comparison):
 
 def test_report_and_pictures(comparison):
     out = comparison.out_dir
-    for name in ("comparison.md", "trajectories.png", "pr_curves.png", "view_angles.png", "report.html"):
+    pictures = ("trajectories.png", "topology.png", "meshes.png", "pr_curves.png", "view_angles.png")
+    for name in ("comparison.md", "report.html", *pictures):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 3  # self-contained: every picture embedded
+    assert page.count("data:image/png;base64,") == len(pictures)  # self-contained: every picture embedded
     assert "http://" not in page and "https://" not in page  # nothing fetched when opened offline
-    for mode in ("none", "retrieval", "bow"):
+    for mode in MODES:
         assert f"<td>{mode}</td>" in page
+    assert 'id="angles"' in page and "90-180&deg;" in page  # verified edges by view angle
     table = (out / "comparison.md").read_text()
     assert "| retrieval |" in table and "ATE RMSE" in table
 
@@ -317,3 +319,33 @@ def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
     config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=0", "verify.order=score"])
     _, report = find_loops(keyframes, object(), verifier, config, False, {})
     assert verifier.asked == [(c.i, c.j) for c in candidates] and report["tried"] == 5
+
+
+def test_report_opens_in_a_real_browser(comparison):
+    """Headless Chromium (Debian's ``chromium``, installed by install.sh) loads report.html:
+    the page's own check finds every picture decoded, the tables are in the rendered DOM, and
+    the screenshot (kept beside the report) is a full page, not a blank one."""
+    import shutil
+    import subprocess
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert browser, "chromium is not installed: run install.sh (it installs Debian's chromium for this test)"
+    page = comparison.out_dir / "report.html"
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+             "--virtual-time-budget=20000"]
+    dom = subprocess.run([*flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    pictures = dom.stdout.count("<img ")
+    assert pictures == 5 and f'data-images="{pictures}/{pictures}"' in dom.stdout, dom.stdout[-500:]
+    for table in ("comparison", "angles", "stages"):
+        assert f'<table id="{table}">' in dom.stdout
+    assert dom.stdout.count("<tr>") >= 3 * (1 + len(MODES))
+    shot = comparison.out_dir / "report.png"
+    done = subprocess.run([*flags, "--window-size=1400,3000", f"--screenshot={shot}", page.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and shot.is_file(), done.stderr[-2000:]
+    import cv2
+
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (3000, 1400)
+    assert image.std() > 20  # text, tables and plots, not an empty page

@@ -64,7 +64,7 @@ def test_features_are_cached_per_keyframe(keyframes, verifier):
     assert len(first.keypoints) > 200  # RootSIFT on a textured room
     fallback = verifier.features(keyframes[0], fallback=True)
     assert verifier.features(keyframes[0], fallback=True) is fallback and fallback is not first
-    assert len(fallback.keypoints) == VerifyConfig().fallback_max_features  # ASIFT, capped
+    assert len(first.keypoints) < len(fallback.keypoints) <= VerifyConfig().fallback_max_features  # ASIFT, capped
 
 
 def test_affine_features_take_over_where_the_first_ones_fail(keyframes):

@@ -50,6 +50,8 @@ def extract(
     mask: Optional[np.ndarray] = None,
     scale: float = 1.0,
     spread: bool = False,
+    max_tilt: int = 5,
+    rotate_step: float = 72.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Detect and describe local features of one image.
 
@@ -61,7 +63,11 @@ def extract(
     0.5 is ~4x faster), keypoints are mapped back to the input's pixel coordinates;
     spread: apply the cap over a grid of cells (the strongest of every cell first, then the
     second of every cell, ...) rather than over the whole image, so that one textured corner
-    does not take the whole budget.
+    does not take the whole budget;
+    max_tilt, rotate_step: ``asift``'s simulated views (OpenCV ``AffineFeature``): tilts up to
+    sqrt(2)^max_tilt (5: up to 5.7, 80 degrees off the image plane's normal, as in the paper;
+    2: up to 2, 60 degrees, about a third of the cost), in-plane rotations every
+    rotate_step / tilt degrees.
 
     Returns (keypoints (N, 2) float32 pixel coordinates (u, v) in the input image,
     descriptors (N, 128) float32: RootSIFT for ``rootsift``, SIFT for ``sift`` and ``asift``).
@@ -83,7 +89,7 @@ def extract(
     cap = int(max_features) if max_features else 0
     if kind == "asift":
         # No per-view cap: every simulated view is a full SIFT run; the union is capped below.
-        detector = cv2.AffineFeature.create(cv2.SIFT_create())
+        detector = cv2.AffineFeature.create(cv2.SIFT_create(), maxTilt=int(max_tilt), rotateStepBase=float(rotate_step))
     else:
         detector = cv2.SIFT_create(nfeatures=0 if spread else cap)  # spread caps below
     keypoints, descriptors = detector.detectAndCompute(gray, detect_mask)

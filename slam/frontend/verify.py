@@ -138,7 +138,8 @@ class Verifier:
         else:
             scale = cfg.fallback_scale if fallback else cfg.feature_scale
             cap = cfg.fallback_max_features if fallback else cfg.max_features
-            uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback)
+            uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback,
+                               max_tilt=cfg.fallback_max_tilt, rotate_step=cfg.fallback_rotate_step)
         cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
         self._features[(kind, keyframe.id)] = cached
         self.feature_seconds[keyframe.id] = self.feature_seconds.get(keyframe.id, 0.0) + time.perf_counter() - start
