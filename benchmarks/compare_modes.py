@@ -2,12 +2,16 @@
 
 Runs `slam-app compare` (library call, no meshes unless --mesh) and, with --noisy, the
 noisy-odometry experiment on each dataset, then prints one table of ATE / verified / false
-loops per dataset and mode, and (with --noisy) the mean APE table. Issue 5's targets are
-printed as checks: hierarchical ATE below none / retrieval / bow; no false edge kept;
-hierarchical < bow < noisy input in mean APE.
+loops per dataset and mode (with the true edges verified and kept at 90-180 degrees of view
+angle), and (with --noisy) the mean APE table. Issue 5's and 11's targets are printed as
+checks: hierarchical ATE below none and <= 0.9x retrieval's and bow's; more true 90-180 degree
+edges verified by hierarchical than by either; no false edge kept; hierarchical below both
+baselines (and bow below the noisy input) in mean APE.
 
     python benchmarks/compare_modes.py                      # fr1_rpy, cabinet, three rendered scenes
     python benchmarks/compare_modes.py tum_fr1_rpy synth:office:600 --noisy --out /tmp/cmp
+    python benchmarks/compare_modes.py synth:office:1538 synth:apartment:1559 --size 320x240 \
+        --seeds 0,1 --noisy --no-real-odometry --out /tmp/cmp-synth      # issue 11's table
 
 Datasets: folder names under the data folder ($SLAM_APP_DATA or ../shared/data), paths, or
 ``synth:SCENE[:FRAMES]`` (rendered once into --out and reused). Overrides: --set KEY=VALUE.
@@ -37,6 +41,7 @@ def main() -> None:
                         help="render size of synthetic scenes; 320x240 is tracked at full resolution "
                              "(tracking.scale=1, keyframe_scale=1: the same images the default config "
                              "tracks from 640x480), as `slam-app demo` does")
+    parser.add_argument("--seeds", default="0", help="render seeds of the synthetic scenes, comma-separated")
     parser.add_argument("--no-real-odometry", action="store_true",
                         help="noisy-odometry experiment without the table on the tracked odometry")
     args = parser.parse_args()
@@ -51,23 +56,28 @@ def main() -> None:
     modes = parse_modes(args.modes)
     width, height = (int(v) for v in args.size.split("x"))
     rows, noisy_rows, checks = [], [], []
-    for spec in args.datasets:
+    seeds = [int(s) for s in args.seeds.split(",")]
+    jobs = [(f"{spec}:seed{seed}" if len(seeds) > 1 else spec, spec, seed) for spec in args.datasets
+            for seed in (seeds if parse_synthetic(spec) else [0])]
+    for label, spec, seed in jobs:
         config = load_config(None, args.overrides)
         if parse_synthetic(spec):
-            folder = render_synthetic(spec, args.out / "data", width, height)
+            folder = render_synthetic(spec, args.out / "data", width, height, seed=seed)
             if width <= 320:
                 config = load_config(None, [*SMALL_RENDER_OVERRIDES, *args.overrides])
         else:
             folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
-        name = spec.replace(":", "_")
+        name = label.replace(":", "_")
+        spec = label
         dataset = open_dataset(folder, config.dataset)
         start = time.perf_counter()
         comparison = compare_modes(dataset, config, modes, args.out / name, progress=False, mesh=args.mesh)
         print(f"# {spec}: compared in {time.perf_counter() - start:.0f} s -> {comparison.out_dir}", flush=True)
         for mode, r in comparison.rows.items():
-            rows.append([spec, mode, r["ate_rmse"], r["ate_max"], r["candidates"], r["verified"],
+            wide = _wide(r)
+            rows.append([spec, mode, r["ate_rmse"], r["ate_max"], r["candidates"], r.get("tried"), r["verified"],
                          r["verified_false"], r["accepted"], r["accepted_false"], r["loop_precision"],
-                         r["time_s"]])
+                         f"{wide[0]} / {wide[1]}" if wide else None, r["time_s"]])
         checks += _ate_checks(spec, comparison.rows)
         if args.noisy:
             result = noisy_odometry_experiment(dataset, config, [m for m in modes if m != "none"],
@@ -83,9 +93,13 @@ def main() -> None:
                 checks.append(f"{spec}: noisy odometry hierarchical < bow < input (mean APE): "
                               f"{'yes' if ok else 'NO'} ({t['hierarchical']['ape_mean']:.4f} / "
                               f"{t['bow']['ape_mean']:.4f} / {t[INPUT_ROW]['ape_mean']:.4f})")
+            if "hierarchical" in t and "retrieval" in t:
+                ok = t["hierarchical"]["ape_mean"] < t["retrieval"]["ape_mean"]
+                checks.append(f"{spec}: noisy odometry hierarchical < retrieval (mean APE): {'yes' if ok else 'NO'} "
+                              f"({t['hierarchical']['ape_mean']:.4f} / {t['retrieval']['ape_mean']:.4f})")
     print()
-    print(format_table(["dataset", "mode", "ATE RMSE (m)", "ATE max (m)", "candidates", "verified", "false",
-                        "kept", "false kept", "loop P", "time (s)"], rows))
+    print(format_table(["dataset", "mode", "ATE RMSE (m)", "ATE max (m)", "candidates", "tried", "verified", "false",
+                        "kept", "false kept", "loop P", "true 90-180 deg (verified / kept)", "time (s)"], rows))
     if noisy_rows:
         print()
         print(format_table(["dataset", "odometry", "row", "APE min", "APE mean", "APE max", "verified loops"],
@@ -97,6 +111,15 @@ def main() -> None:
                                                       indent=1, default=str))
 
 
+def _wide(row: dict) -> tuple[int, int] | None:
+    """(true verified, true kept) edges in the widest view-angle bin (90-180 by default)."""
+    bins = row.get("edges_by_view_angle")
+    if not bins:
+        return None
+    last = list(bins.values())[-1]
+    return last["true"], last["kept_true"]
+
+
 def _ate_checks(spec: str, rows: dict) -> list[str]:
     lines = []
     if "hierarchical" in rows and rows["hierarchical"]["ate_rmse"] is not None:
@@ -104,7 +127,16 @@ def _ate_checks(spec: str, rows: dict) -> list[str]:
         for other in ("none", "retrieval", "bow"):
             if other in rows and rows[other]["ate_rmse"] is not None:
                 o = rows[other]["ate_rmse"]
-                lines.append(f"{spec}: hierarchical ATE {h:.4f} < {other} {o:.4f}: {'yes' if h < o else 'NO'}")
+                factor = 1.0 if other == "none" else 0.9
+                ok = h < o if other == "none" else h <= factor * o
+                lines.append(f"{spec}: hierarchical ATE {h:.4f} {'<' if other == 'none' else '<= 0.9 x'} {other} "
+                             f"{o:.4f}: {'yes' if ok else 'NO'}")
+        wide = {m: _wide(r) for m, r in rows.items() if m in ("hierarchical", "retrieval", "bow")}
+        if wide.get("hierarchical") is not None:
+            others = [m for m in ("retrieval", "bow") if wide.get(m) is not None]
+            ok = all(wide["hierarchical"][0] > wide[m][0] for m in others)
+            lines.append(f"{spec}: true 90-180 deg edges verified, hierarchical {wide['hierarchical'][0]} > "
+                         + ", ".join(f"{m} {wide[m][0]}" for m in others) + f": {'yes' if ok else 'NO'}")
     kept_false = sum(r["accepted_false"] or 0 for r in rows.values())
     lines.append(f"{spec}: false edges kept over all modes: {kept_false}")
     return lines

@@ -339,7 +339,9 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
 
 @cli.command("demo")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/demo"), show_default=True)
-@click.option("--scene", default="room", show_default=True)
+@click.option("--scene", default="office", show_default=True,
+              help="built-in scene: office (a corridor walked out and back: places revisited from the opposite "
+                   "direction), room, apartment")
 @click.option("--frames", "n_frames", type=int, default=0, show_default=True, help="frames to render (0: the whole walk)")
 @click.option("--stride", type=int, default=3, show_default=True, help="process every n-th rendered frame")
 @click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True, help="loop modes compared")

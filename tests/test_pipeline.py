@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import shutil
+import stat
 from pathlib import Path
 
 import cv2
@@ -61,6 +62,12 @@ def _check_outputs(result, n_frames: int) -> dict:
     graph = o3d.io.read_pose_graph(str(out / "pose_graph.json"))
     assert len(graph.nodes) == result.metrics["tracking"]["keyframes"]
     assert not list(out.glob(".*tmp*")), "temporary files left behind"
+    # Every output is as readable as run.log (a plain file, created under the umask): the atomic
+    # writes once left config.yaml, the trajectories, mesh and metrics at 0600.
+    log_mode = stat.S_IMODE((out / "run.log").stat().st_mode)
+    for path in out.iterdir():
+        if path.is_file():
+            assert stat.S_IMODE(path.stat().st_mode) == log_mode, path.name
     return json.loads((out / "metrics.json").read_text())
 
 

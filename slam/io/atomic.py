@@ -18,7 +18,10 @@ def atomic_path(target: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success it is renamed to ``target``.
 
     The temporary name keeps the target's suffix so that writers that pick a format by suffix
-    (Open3D, OpenCV) still work. On an exception the temporary file is removed.
+    (Open3D, OpenCV) still work. On an exception the temporary file is removed. The file ends
+    with the permissions of any newly created file (0666 less the umask), not the 0600 that
+    ``mkstemp`` gives its temporary, so that colleagues, web servers and container volumes can
+    read the outputs like every other file.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -28,10 +31,26 @@ def atomic_path(target: Path | str) -> Iterator[Path]:
     tmp = Path(tmp_name)
     try:
         yield tmp
+        if tmp.exists():  # some writers replace the file rather than write into it
+            os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, target)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _umask() -> int:
+    """The process's umask: from /proc on Linux (reading it with os.umask means setting it, for a
+    moment, for every thread), else by setting and restoring it."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(target: Path | str, text: str) -> Path:
