@@ -110,13 +110,17 @@ class TrackingConfig(_Closed):
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
     min_conditioning: float = Field(
-        0.005, ge=0, lt=1,
+        0.02, ge=0, lt=1,
         description="a translation the reference's surfaces pin with less than this fraction of "
                     "the strongest point-to-plane information (eigenvalues of sum n n^T, normals "
                     "over 8 pixels: a single wall, a floor, a corridor) is taken from the feature "
-                    "guess instead (status 'degenerate'), or the frame is lost without one. "
-                    "Measured: a textured wall alone with 2 mm noise 0.0003-0.0044, the "
-                    "low-texture tum_fr3_cabinet 0.011 and up, tum_fr1_rpy's desk 0.013 and up",
+                    "guess instead, with the rotation (status 'degenerate'), or the frame is lost "
+                    "without one. Measured: a textured wall alone with 2 mm noise 0.0003-0.0044, the "
+                    "low-texture tum_fr3_cabinet 0.011 and up, tum_fr1_rpy's desk 0.013 and up; on the "
+                    "rendered office walk (320x240, 10 Hz) dense steps at 0.005-0.02 were 11-15 mm off "
+                    "on average, remapped ones 3.6 mm: its ATE 0.56-0.72 m at 0.005, 0.17-0.28 m at 0.02 "
+                    "(three subsamplings); tum_fr1_rpy 0.035 / 0.036 m; the cabinet's sparse keyframes lose "
+                    "33 frames instead of 2 (ATE 1.01 / 0.96 m)",
     )
     min_valid_depth: float = Field(0.05, ge=0, le=1, description="frames with less valid depth (fraction of pixels) are not fused")
     max_lost_frames: int = Field(5, ge=0, description="consecutive failed frames before a new segment starts")

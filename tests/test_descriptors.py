@@ -328,6 +328,18 @@ def test_pca_whitening_is_clamped_to_the_keyframe_count(room, caplog):
     np.testing.assert_allclose(d.pca.apply(raw), d.global_descriptors, atol=1e-5)
 
 
+def test_a_bow_vocabulary_larger_than_the_run_shrinks_to_fit_and_says_so(room, caplog):
+    # Three keyframes of at most 100 features: far fewer than 1000 BoW words (the default). The
+    # run still has texture (the 16-word VLAD fits), so the BoW vocabulary shrinks, with a warning.
+    config = DescriptorConfig(vocabulary_size=16, bow_vocabulary_size=1000, max_features=100)
+    with caplog.at_level(logging.WARNING, logger="slam.frontend.descriptors"):
+        d = describe_keyframes(room["keyframes"][:3], config)
+    total = sum(len(x) for x in d.local_descriptors)
+    assert total < 1000 and len(d.bow.centres) == total // 2
+    assert f"bow_vocabulary_size=1000 reduced to {total // 2}" in caplog.text
+    assert all(len(w) == len(x) and (w < total // 2).all() for w, x in zip(d.words, d.local_descriptors))
+
+
 def test_errors_say_what_to_do(room, vlad_run, tmp_path):
     with pytest.raises(SlamError, match="no keyframes"):
         describe_keyframes([], DescriptorConfig())

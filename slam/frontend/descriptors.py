@@ -504,10 +504,16 @@ def _vocabularies(local: list[np.ndarray], config: DescriptorConfig
                  time.perf_counter() - start)
     if bow_centres is None:
         start = time.perf_counter()
-        bow_centres = fit_centres(local, config.bow_vocabulary_size, config.vocabulary_samples, config.seed + 1,
-                                  minibatch=True)
-        log.info("fitted a %d-word BoW vocabulary on the keyframes in %.1f s", config.bow_vocabulary_size,
-                 time.perf_counter() - start)
+        size = config.bow_vocabulary_size
+        total = sum(len(x) for x in local)
+        if size > total // 2 >= config.vocabulary_size:
+            # A short or low-texture run: fewer features than the BoW vocabulary has words. The
+            # VLAD vocabulary fitted, so the run has texture; the BoW one shrinks to fit, and says so.
+            log.warning("only %d local features: bow_vocabulary_size=%d reduced to %d for this run "
+                        "(give descriptors.vocabulary_file for a fixed vocabulary)", total, size, total // 2)
+            size = total // 2
+        bow_centres = fit_centres(local, size, config.vocabulary_samples, config.seed + 1, minibatch=True)
+        log.info("fitted a %d-word BoW vocabulary on the keyframes in %.1f s", size, time.perf_counter() - start)
     vlad = VladEncoder(vlad_centres, config.intra_normalise, config.power_normalise)
     words = [_nearest_centre(x, bow_centres) for x in local]
     if bow_idf is None:
