@@ -528,8 +528,8 @@ class VerifyConfig(_Closed):
     order: Literal["score", "per_link"] = Field(
         "per_link",
         description="which candidates use the budget first: the best by score, or (per_link) "
-                    "the best pair of every hierarchical sequence-graph link first, then the second of "
-                    "each, ... (other modes have no links: score order)",
+                    "the best pair of every hierarchical sequence-graph link first, then the rest by score "
+                    "(other modes have no links: score order)",
     )
     feature: Literal["asift", "rootsift", "sift"] = Field(
         "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"

@@ -314,15 +314,18 @@ def select_for_verification(candidates: list, budget: int, radius: int, order: s
     skipped ones fill what is left of the budget. radius 0 = the best ``budget`` by score.
 
     order "per_link": candidates that name their sequence-graph link (``why["sequences"]``, the
-    hierarchical mode) are taken round-robin over links — the best pair of every link (links
-    by their best score), then the second best of every link, ... — so the budget spreads over
-    the places the topology linked; candidates without a link are each their own group."""
+    hierarchical mode) — the best pair of every link first (links by their best score), so
+    every place the topology linked gets tried, then all the rest by score; candidates without
+    a link keep the score order. (Round-robin over links instead — the second of every link
+    before any third — verified 35 true edges of 221 tried on the rendered office walk at 5 Hz,
+    against 104 for this order: most links are weak, their second pairs rarely verify.)"""
     if order == "per_link":
-        groups: dict = {}
+        firsts, rest, seen = [], [], set()
         for k, c in enumerate(candidates):
-            groups.setdefault((c.why or {}).get("sequences", ("single", k)), []).append(c)
-        lists = list(groups.values())  # in order of each group's best candidate (input is best first)
-        candidates = [g[r] for r in range(max((len(g) for g in lists), default=0)) for g in lists if r < len(g)]
+            link = (c.why or {}).get("sequences", ("single", k))
+            (rest if link in seen else firsts).append(c)
+            seen.add(link)
+        candidates = firsts + rest
     if radius <= 0:
         return list(candidates[:budget])
     chosen, skipped = [], []

@@ -263,9 +263,10 @@ def test_per_link_order_spreads_the_budget_over_sequence_links():
     spec = [("a", 0.9), ("a", 0.8), ("a", 0.7), ("b", 0.6), ("c", 0.5), ("b", 0.4)]
     candidates = [LoopCandidate(k, 100 + k, score, {"mode": "hierarchical", "sequences": link[name]})
                   for k, (name, score) in enumerate(spec)]
-    chosen = select_for_verification(candidates, 4, 0, "per_link")
-    # best of a, best of b, best of c, then the second of a
-    assert [c.score for c in chosen] == [0.9, 0.6, 0.5, 0.8]
+    chosen = select_for_verification(candidates, 6, 0, "per_link")
+    # best of a, best of b, best of c, then the rest by score (a's second and third before b's second)
+    assert [c.score for c in chosen] == [0.9, 0.6, 0.5, 0.8, 0.7, 0.4]
+    assert [c.score for c in select_for_verification(candidates, 4, 0, "per_link")] == [0.9, 0.6, 0.5, 0.8]
     # Candidates without a link (other modes) keep the score order.
     plain = [LoopCandidate(k, 100 + k, 1.0 - 0.1 * k) for k in range(5)]
     assert select_for_verification(plain, 3, 0, "per_link") == plain[:3]
