@@ -248,3 +248,39 @@ def test_default_loop_closure_on_unregistered_sensor_data(room_walk_unregistered
     assert sum(e.uncertain for e in graph.edges) == loops["accepted"]
     ate, tracking_only = result.metrics["ate"]["rmse"], result.metrics["ate_tracking_only"]["rmse"]
     assert ate <= tracking_only, (ate, tracking_only)
+
+
+@pytest.fixture(scope="module")
+def corridor_out_and_back(tmp_path_factory) -> Path:
+    """30 s of the rendered office walk at 5 Hz (150 frames, 320x240): along the corridor into
+    the lobby and back, so the corridor is seen again from the opposite direction (~170 deg)."""
+    out = tmp_path_factory.mktemp("synth") / "corridor"
+    render_dataset(out, scene="office", seed=0, width=320, height=240, first=270, n_frames=1170, stride=6,
+                   progress=False)
+    return out
+
+
+def test_hierarchical_closes_opposite_direction_loops_end_to_end(corridor_out_and_back, tmp_path):
+    # Detect (HUTS), verify (RootSIFT / ASIFT, PnP, dense ICP), optimise, fuse: the default path
+    # of `slam-app process`, with a fixed count of candidates instead of a time budget so that
+    # the test verifies the same ones on any machine.
+    result = _run(corridor_out_and_back, tmp_path / "run", "loops.mode=hierarchical", "verify.budget_s=0",
+                  "verify.max_candidates=30")
+    metrics = _check_outputs(result, 150)
+    loops = metrics["loops"]
+    assert loops["mode"] == "hierarchical" and loops["candidates"] > 30 and loops["tried"] == 30
+    kept = [e for e in result.loop_edges if (e.i, e.j) in result.kept_loops]
+    assert len(kept) >= 5, loops
+    ds = open_dataset(corridor_out_and_back)
+    stamps = ds.ground_truth.timestamps
+    truth = {}
+    for k, t in enumerate(result.keyframe_trajectory.timestamps):
+        truth[k] = ds.ground_truth.poses[int(np.argmin(np.abs(stamps - t)))]
+    wide = 0
+    for e in kept:
+        metres, degrees = result.edge_errors[(e.i, e.j)]
+        assert metres < 0.10 and degrees < 5.0, (e.i, e.j, metres, degrees)  # every kept edge is true
+        view = np.degrees(np.arccos(np.clip(truth[e.i][:3, 2] @ truth[e.j][:3, 2], -1.0, 1.0)))
+        wide += view >= 90.0
+    assert wide >= 3  # the corridor seen from the other way
+    assert metrics["ate"]["rmse"] < 0.7 * metrics["ate_tracking_only"]["rmse"], (metrics["ate"], metrics["ate_tracking_only"])

@@ -304,6 +304,7 @@ def render_dataset(
     overwrite: bool = False,
     sensor: str | SensorModel = "ideal",
     stride: int = 1,
+    first: int = 0,
 ) -> SynthResult:
     """Render a synthetic RGB-D sequence with ground truth into ``out_dir`` in ``layout``.
 
@@ -317,19 +318,25 @@ def render_dataset(
     pose at the colour stamp and the intrinsics written are the colour camera's, whatever the
     depth pixels are (see :mod:`slam.synth.sensor`); synth.json records the model.
     stride: keep every stride-th frame of those (a 30 / stride Hz recording of the same walk;
-    cheaper than rendering every frame and dropping some with ``dataset.stride``).
+    cheaper than rendering every frame and dropping some with ``dataset.stride``); first: start
+    at this frame of the walk (with n_frames: the frames first .. n_frames - 1), e.g. one stretch
+    of a long walk for a short test.
     Raises SlamError for an unknown scene or sensor, ValueError for a bad size, frame count or stride.
     """
     if stride < 1:
         raise ValueError(f"stride must be at least 1, got {stride}")
+    if first < 0:
+        raise ValueError(f"first must be at least 0, got {first}")
     out_dir = Path(out_dir)
     model = get_sensor(sensor)
     intrinsics = camera_intrinsics(width, height)
     start = time.perf_counter()
     built = build_scene(scene, seed)
     trajectory = built.trajectory(n_frames, start_time=SYNTH_START_TIME)
-    if stride > 1:
-        trajectory = Trajectory(trajectory.timestamps[::stride], trajectory.poses[::stride])
+    if stride > 1 or first > 0:
+        trajectory = Trajectory(trajectory.timestamps[first::stride], trajectory.poses[first::stride])
+        if len(trajectory) == 0:
+            raise ValueError(f"first={first} is past the walk's last frame")
     build_seconds = time.perf_counter() - start
     renderer: Renderer | SensorRenderer
     if model.ideal:  # the original single-camera path, unchanged (and one cast per frame)
