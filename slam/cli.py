@@ -343,7 +343,8 @@ def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width:
               help="built-in scene: office (a corridor walked out and back: places revisited from the opposite "
                    "direction), room, apartment")
 @click.option("--frames", "n_frames", type=int, default=0, show_default=True, help="frames to render (0: the whole walk)")
-@click.option("--stride", type=int, default=3, show_default=True, help="process every n-th rendered frame")
+@click.option("--stride", type=int, default=3, show_default=True,
+              help="render and process every n-th frame of the walk (a 30/n Hz recording)")
 @click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True, help="loop modes compared")
 @click.option("--sensor", default="ideal", show_default=True, callback=_check_sensor, help=_SENSOR_HELP)
 @click.option("--no-progress", is_flag=True, help="no progress bars")
@@ -358,10 +359,13 @@ def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, 
 
     names = parse_modes(modes)
     data_dir = out_dir / (f"synth_{scene}" if sensor == "ideal" else f"synth_{scene}_{sensor}")
+    # Only the frames processed are rendered: every stride-th of the walk, a 30/stride Hz recording.
     rendered = render_dataset(data_dir, scene=scene, seed=0, width=320, height=240, n_frames=n_frames or None,
-                              progress=not no_progress, overwrite=True, sensor=sensor)
+                              progress=not no_progress, overwrite=True, sensor=sensor, stride=stride)
     click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
-    config = load_config(None, [*SMALL_RENDER_OVERRIDES, f"dataset.stride={stride}"])
+    # Meshes at 2 cm: a 320x240 pixel is 1-2 cm wide at the walk's 2-4 m, and fusing four modes at
+    # 1 cm took 90 s of the demo's 260 s.
+    config = load_config(None, [*SMALL_RENDER_OVERRIDES, "mapping.voxel_size=0.02"])
     comparison = compare_modes(open_dataset(data_dir, config.dataset), config, names, out_dir / "compare",
                                progress=not no_progress)
     click.echo(comparison.table, nl=False)

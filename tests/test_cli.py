@@ -62,3 +62,18 @@ def test_process_refuses_an_unknown_loop_mode_before_tracking(data_dir, tmp_path
     result = run("process", str(data_dir / "tum_fr1_xyz_2frames"), "-o", str(tmp_path / "r"), "--loops", "bogus")
     assert result.exit_code == 1 and "unknown loop mode" in result.output
     assert not (tmp_path / "r").exists()
+
+
+def test_demo_success_path_renders_compares_and_reports(tmp_path):
+    # The smallest demo that still means something: 20 frames of the room (every 3rd of 60),
+    # two modes. It renders only the frames it processes, and ends with the report's path.
+    out = tmp_path / "demo"
+    result = run("demo", "-o", str(out), "--scene", "room", "--frames", "60", "--stride", "3",
+                 "--modes", "none,hierarchical", "--no-progress")
+    assert result.exit_code == 0, result.output
+    assert len(list((out / "synth_room" / "rgb").iterdir())) == 20
+    assert "| hierarchical |" in result.output and "ATE (m)" in result.output
+    report = out / "compare" / "report.html"
+    assert f"report:     {report}" in result.output and report.is_file()
+    assert json.loads((out / "compare" / "comparison.json").read_text()).keys() == {"none", "hierarchical"}
+    assert (out / "compare" / "hierarchical" / "mesh.ply").stat().st_size > 0
