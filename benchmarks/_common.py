@@ -152,3 +152,14 @@ def cached_tracking(dataset, config, cache: Path | None, name: str, timings: dic
     cache.mkdir(parents=True, exist_ok=True)
     path.write_bytes(pickle.dumps(tracking))
     return tracking
+
+
+def dataset_at_320x240(spec: str, out: Path, overrides: list[str]) -> tuple[Path, list[str]]:
+    """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at 320x240 into
+    ``out`` and tracked at full resolution (``SMALL_RENDER_OVERRIDES`` first, as the demo does),
+    else a folder (a path, or a name under the data folder) with ``overrides`` as they are."""
+    from slam.synth import SMALL_RENDER_OVERRIDES
+
+    if parse_synthetic(spec):
+        return render_synthetic(spec, out, 320, 240), [*SMALL_RENDER_OVERRIDES, *overrides]
+    return (Path(spec) if Path(spec).is_dir() else data_dir() / spec), list(overrides)

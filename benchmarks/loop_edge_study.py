@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import cached_tracking, data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+from _common import cached_tracking, dataset_at_320x240, format_table, machine_line
 
 DEFAULT = ["tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "synth:room:600", "synth:office:900", "synth:apartment:900"]
 
@@ -49,17 +49,12 @@ def main() -> None:
 
     from slam.config import load_config
     from slam.io import open_dataset
-    from slam.synth import SMALL_RENDER_OVERRIDES
 
     print(machine_line(), flush=True)
     summary, edge_rows = [], []
     for spec in args.datasets:
-        overrides = list(args.overrides) + ([f"loops.mode={args.mode}"] if args.mode else [])
-        if parse_synthetic(spec):
-            folder = render_synthetic(spec, args.out / "data", 320, 240)
-            overrides = [*SMALL_RENDER_OVERRIDES, *overrides]
-        else:
-            folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
+        folder, overrides = dataset_at_320x240(
+            spec, args.out / "data", list(args.overrides) + ([f"loops.mode={args.mode}"] if args.mode else []))
         config = load_config(None, overrides)
         dataset = open_dataset(folder, config.dataset)
         name = spec.replace(":", "_").replace("/", "_")

@@ -25,8 +25,8 @@ import argparse
 import time
 from pathlib import Path
 
-from _common import (cached_tracking, commit, data_dir, format_table, machine_line, parse_synthetic,
-                     reference_frames_per_second, render_synthetic)
+from _common import (cached_tracking, commit, data_dir, dataset_at_320x240, format_table, machine_line,
+                     reference_frames_per_second)
 
 DEFAULT = ["tum_fr1_rpy", "synth:office:900"]
 
@@ -46,7 +46,6 @@ def main() -> None:
     from slam.frontend.loops import detect_loops
     from slam.io import open_dataset
     from slam.pipeline import _new_verifier, describe, prepare, select_for_verification
-    from slam.synth import SMALL_RENDER_OVERRIDES
     from slam.types import LoopEdge
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -56,12 +55,8 @@ def main() -> None:
     print(f"# reference: bare Open3D odometry {reference:.1f} frames/s ({frame_ms:.1f} ms a frame)", flush=True)
     rows = []
     for spec in args.datasets:
-        overrides = ["loops.mode=hierarchical", "verify.budget_s=0", "verify.max_candidates=0", *args.overrides]
-        if parse_synthetic(spec):
-            folder = render_synthetic(spec, args.out / "data", 320, 240)
-            overrides = [*SMALL_RENDER_OVERRIDES, *overrides]
-        else:
-            folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
+        folder, overrides = dataset_at_320x240(spec, args.out / "data", [
+            "loops.mode=hierarchical", "verify.budget_s=0", "verify.max_candidates=0", *args.overrides])
         config = load_config(None, overrides)
         prepare(config)
         dataset = open_dataset(folder, config.dataset)
