@@ -228,7 +228,8 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
             break
         chosen.append(candidate)
         result = verifier.verify(candidate)
-        charged = verifier.cost([(c.i, c.j) for c in chosen])
+        if vcfg.budget_s:
+            charged = verifier.cost([(c.i, c.j) for c in chosen])
         if isinstance(result, LoopEdge):
             edges.append(result)
             report["rows"].append((candidate, "verified", ""))
@@ -318,7 +319,8 @@ def select_for_verification(candidates: list, budget: int, radius: int, order: s
     every place the topology linked gets tried, then all the rest by score; candidates without
     a link keep the score order. (Round-robin over links instead — the second of every link
     before any third — verified 35 true edges of 221 tried on the rendered office walk at 5 Hz,
-    against 104 for this order: most links are weak, their second pairs rarely verify.)"""
+    against 108 of 241 for this order and 104 of 221 for score order: most links are weak, their
+    second pairs rarely verify.)"""
     if order == "per_link":
         firsts, rest, seen = [], [], set()
         for k, c in enumerate(candidates):
