@@ -55,7 +55,9 @@ def test_comparison_json_has_every_mode_and_the_required_keys(comparison):
         assert row["verified_true"] + row["verified_false"] == row["verified"]
         # every verified edge is kept, pruned by the optimiser, or refused by the acceptance tests
         assert row["accepted"] + row["pruned"] + row["inconsistent"] == row["verified"], row
-    assert data["none"]["candidates"] == 0 and data["none"]["time_s"] < 0.1  # optimisation only
+    # none's own time is its optimisation alone (no description, detection or verification charged)
+    assert data["none"]["candidates"] == 0
+    assert data["none"]["time_s"] == pytest.approx(data["none"]["stage_s"].get("optimisation", 0.0), abs=2e-3)
     assert data["retrieval"]["candidates"] >= 1 and data["retrieval"]["verified"] >= 1
 
 

@@ -1,5 +1,6 @@
 import pytest
 import yaml
+from pydantic import ValidationError
 
 from slam.config import SlamConfig, dump_config, load_config
 from slam.errors import ConfigError
@@ -47,6 +48,6 @@ def test_bad_files_raise_config_error(tmp_path):
 
 def test_config_is_frozen():
     config = SlamConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         config.seed = 3  # type: ignore[misc]
     assert yaml.safe_load(dump_config(config))["dataset"]["format"] == "auto"

@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from slam.config import SlamConfig, load_config
+from slam.config import load_config
 from slam.errors import SlamError
 from slam.io import open_dataset
 from slam.io.trajectory import read_tum
@@ -47,7 +47,9 @@ def _rewrite_list(folder: Path, name: str, keep) -> None:
 
 def _run(dataset_dir: Path, out: Path, *overrides: str):
     config = load_config(None, [*FAST, *overrides])
-    return run(open_dataset(dataset_dir, config.dataset), config, out, progress=False)
+    result = run(open_dataset(dataset_dir, config.dataset), config, out, progress=False)
+    result.given_config = config  # what _check_outputs compares config.yaml with
+    return result
 
 
 def _check_outputs(result, n_frames: int) -> dict:
@@ -56,7 +58,9 @@ def _check_outputs(result, n_frames: int) -> dict:
                  "pose_graph.g2o", "metrics.json", "run.log"):
         assert (out / name).is_file(), name
     assert len(read_tum(out / "trajectory.tum")) == n_frames
-    assert load_config(out / "config.yaml") == result_config(out)
+    given = getattr(result, "given_config", None)
+    if given is not None:  # the saved config is the one the run was given, every override kept
+        assert load_config(out / "config.yaml") == given
     mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
     assert len(mesh.vertices) > 1000 and mesh.has_vertex_colors()
     graph = o3d.io.read_pose_graph(str(out / "pose_graph.json"))
@@ -69,10 +73,6 @@ def _check_outputs(result, n_frames: int) -> dict:
         if path.is_file():
             assert stat.S_IMODE(path.stat().st_mode) == log_mode, path.name
     return json.loads((out / "metrics.json").read_text())
-
-
-def result_config(out: Path) -> SlamConfig:
-    return load_config(out / "config.yaml")
 
 
 def test_synthetic_room_end_to_end(room, tmp_path):
@@ -148,6 +148,7 @@ def test_sparse_real_keyframes_of_fr3_cabinet(data_dir, tmp_path):
     config = load_config(None)
     ds = open_dataset(data_dir / "tum_fr3_cabinet_keyframes", config.dataset)
     result = run(ds, config, tmp_path / "run", progress=False)
+    result.given_config = config
     metrics = _check_outputs(result, 58)
     # 0.23 m and 17 degrees between frames, low texture: it must finish and say how it went.
     assert sum(metrics["tracking"]["statuses"].values()) == 58
