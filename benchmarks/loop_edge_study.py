@@ -75,9 +75,9 @@ def main() -> None:
 
 def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tuple[list, list]:
     from slam.pipeline import (
-        _new_verifier,
         close_loops_and_map,
         describe,
+        new_verifier,
         odometry_drift,
         prepare,
     )
@@ -86,7 +86,7 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
     timings: dict = {}
     tracking = cached_tracking(dataset, config, cache, name, timings)
     descriptors = describe(tracking.keyframes, config, out_dir / "cache", False, timings)
-    verifier = _new_verifier(tracking, config, descriptors)
+    verifier = new_verifier(tracking.keyframes, config, descriptors)
     none = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": "none"})})
     base = close_loops_and_map(dataset, tracking, None, verifier, none, out_dir / "none", False, timings, mesh=False)
     start = time.perf_counter()

@@ -45,7 +45,7 @@ def main() -> None:
     from slam.frontend.features import extract
     from slam.frontend.loops import detect_loops
     from slam.io import open_dataset
-    from slam.pipeline import _new_verifier, describe, prepare, select_for_verification
+    from slam.pipeline import describe, new_verifier, prepare, select_for_verification
     from slam.types import LoopEdge
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -65,7 +65,7 @@ def main() -> None:
         descriptors = describe(tracking.keyframes, config, args.out / name / "cache", False, {})
         detection = detect_loops("hierarchical", tracking.keyframes, descriptors, config.loops)
         chosen = select_for_verification(detection.candidates, len(detection.candidates), 0, config.verify.order)
-        verifier = _new_verifier(tracking, config, descriptors)
+        verifier = new_verifier(tracking.keyframes, config, descriptors)
         start = time.perf_counter()
         results = [verifier.verify(c) for c in chosen]
         wall = time.perf_counter() - start

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import click
 
 from slam import __version__
-from slam.config import DatasetConfig, SlamConfig, dump_config, load_config
+from slam.config import SlamConfig, dump_config, load_config
 from slam.errors import SlamError
 
 log = logging.getLogger("slam")

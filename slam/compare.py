@@ -41,7 +41,7 @@ import numpy as np
 from slam import __version__
 from slam.config import SlamConfig, dump_config
 from slam.errors import SlamError
-from slam.eval.loops import LoopMetrics, bin_label, evaluate_candidates, ground_truth_loops
+from slam.eval.loops import LoopMetrics, bin_masks, evaluate_candidates, ground_truth_loops
 from slam.frontend.loops import LOOP_MODES
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
@@ -51,6 +51,7 @@ from slam.pipeline import (
     attach_run_log,
     close_loops_and_map,
     describe,
+    new_verifier,
     prepare,
     track,
 )
@@ -104,9 +105,7 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         descriptors = None
         if any(m != "none" for m in modes):
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared)
-        from slam.frontend.verify import Verifier, local_features_of
-
-        verifier = Verifier(tracking.keyframes, config.verify, local_features_of(descriptors))
+        verifier = new_verifier(tracking.keyframes, config, descriptors)
         gt = _loop_ground_truth(dataset, tracking, config)
 
         rows: dict[str, dict] = {}
@@ -197,22 +196,14 @@ def edges_by_view_angle(result: RunResult, gt) -> dict[str, dict[str, int]]:
     """Per view-angle bin of ``gt.config.angle_bins`` (the ground-truth angle between the two
     keyframes' viewing directions): verified edges that are true, false, and true ones kept by
     the optimiser. Edges between keyframes without ground truth are left out."""
-    counts = {bin_label(lo, hi): {"true": 0, "false": 0, "kept_true": 0} for lo, hi in gt.config.angle_bins}
-    bins = list(gt.config.angle_bins)
-    for edge in result.loop_edges:
-        if not (gt.knows(edge.i) and gt.knows(edge.j)) or (edge.i, edge.j) not in result.edge_errors:
-            continue
-        angle = gt.angle(edge.i, edge.j)
-        if not np.isfinite(angle):
-            continue
-        k = next((n for n, (lo, hi) in enumerate(bins) if lo <= angle < hi), len(bins) - 1)
-        cell = counts[bin_label(*bins[k])]
-        if _edge_is_true(result, edge):
-            cell["true"] += 1
-            cell["kept_true"] += (edge.i, edge.j) in result.kept_loops
-        else:
-            cell["false"] += 1
-    return counts
+    edges = [e for e in result.loop_edges
+             if gt.knows(e.i) and gt.knows(e.j) and (e.i, e.j) in result.edge_errors]
+    angles = np.array([gt.angle(e.i, e.j) for e in edges], dtype=np.float64)
+    true = np.array([_edge_is_true(result, e) for e in edges], dtype=bool)
+    kept = np.array([(e.i, e.j) in result.kept_loops for e in edges], dtype=bool)
+    return {label: {"true": int((mask & true).sum()), "false": int((mask & ~true).sum()),
+                    "kept_true": int((mask & true & kept).sum())}
+            for label, mask in bin_masks(angles, gt.config.angle_bins).items()}
 
 
 def _edge_is_true(result: RunResult, edge) -> bool:

@@ -162,11 +162,10 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
 def _loops_per_mode(keyframes: list[Keyframe], modes: list[str], config: SlamConfig, cache_dir: Path,
                     progress: bool) -> dict[str, list[LoopEdge]]:
     """Each mode's verified loop edges on ``keyframes`` (one description, one shared verifier)."""
-    from slam.frontend.verify import Verifier, local_features_of
-    from slam.pipeline import describe, find_loops
+    from slam.pipeline import describe, find_loops, new_verifier
 
     descriptors = describe(keyframes, config, cache_dir, progress, {})
-    verifier = Verifier(keyframes, config.verify, local_features_of(descriptors))
+    verifier = new_verifier(keyframes, config, descriptors)
     edges = {}
     for mode in modes:
         mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})

@@ -107,7 +107,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         descriptors = None
         if config.loops.mode != "none":
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings)
-        verifier = _new_verifier(tracking, config, descriptors)
+        verifier = new_verifier(tracking.keyframes, config, descriptors)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings)
         result.files = {**files, **result.files}
         return result
@@ -185,17 +185,19 @@ def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: boo
     return descriptors
 
 
-def _new_verifier(tracking: TrackingOutput, config: SlamConfig, descriptors=None):
-    """The verifier of the keyframes, reusing the description stage's local features."""
+def new_verifier(keyframes: list, config: SlamConfig, descriptors=None):
+    """The verifier of ``keyframes``, reusing the description stage's local features (when
+    ``descriptors`` is given): one per run, shared by every mode of a comparison."""
     from slam.frontend.verify import Verifier, local_features_of
 
-    return Verifier(tracking.keyframes, config.verify, local_features_of(descriptors))
+    return Verifier(keyframes, config.verify, local_features_of(descriptors))
 
 
 def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,
                timings: dict) -> tuple[list[LoopEdge], dict]:
-    """Candidates of the configured mode, the best ``verify.max_candidates`` verified; returns
-    the verified edges and a report of every candidate's fate (for loops.csv / metrics)."""
+    """Candidates of the configured mode, verified in ``verify.order`` (at most
+    ``verify.max_candidates``) until ``verify.budget_s`` is spent; returns the verified edges and
+    a report of every candidate's fate (for loops.csv / metrics)."""
     from tqdm import tqdm
 
     report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
@@ -210,14 +212,14 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology
     vcfg = config.verify
-    chosen = select_for_verification(detection.candidates, vcfg.max_candidates or len(detection.candidates),
-                                     vcfg.suppression_radius, vcfg.order)
-    injected = _false_candidates(keyframes, chosen, config)
-    queue = interleave(chosen, injected)  # injected ones spread evenly, so the budget reaches them alike
+    selected = select_for_verification(detection.candidates, vcfg.max_candidates or len(detection.candidates),
+                                       vcfg.suppression_radius, vcfg.order)
+    injected = _false_candidates(keyframes, selected, config)
+    queue = interleave(selected, injected)  # injected ones spread evenly, so the budget reaches them alike
     report["injected"] = len(injected)
     edges: list[LoopEdge] = []
     rejections: dict[str, int] = {}
-    chosen, charged = [], 0.0
+    chosen, charged = [], 0.0  # the candidates tried, and what they cost
     bar = tqdm(queue, desc="verification", unit="candidate", disable=not progress)
     for candidate in bar:
         if vcfg.budget_s and charged >= vcfg.budget_s:

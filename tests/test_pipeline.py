@@ -17,6 +17,7 @@ import pytest
 
 from slam.config import load_config
 from slam.errors import SlamError
+from slam.eval.overlap import view_angle_deg
 from slam.io import open_dataset
 from slam.io.trajectory import read_tum
 from slam.pipeline import check_out_dir, default_out_dir, run
@@ -281,7 +282,6 @@ def test_hierarchical_closes_opposite_direction_loops_end_to_end(corridor_out_an
     for e in kept:
         metres, degrees = result.edge_errors[(e.i, e.j)]
         assert metres < 0.10 and degrees < 5.0, (e.i, e.j, metres, degrees)  # every kept edge is true
-        view = np.degrees(np.arccos(np.clip(truth[e.i][:3, 2] @ truth[e.j][:3, 2], -1.0, 1.0)))
-        wide += view >= 90.0
+        wide += view_angle_deg(truth[e.i], truth[e.j]) >= 90.0
     assert wide >= 3  # the corridor seen from the other way
     assert metrics["ate"]["rmse"] < 0.7 * metrics["ate_tracking_only"]["rmse"], (metrics["ate"], metrics["ate_tracking_only"])

@@ -89,7 +89,7 @@ def bin_label(lo: float, hi: float) -> str:
     return f"{lo:g}-{hi:g}"
 
 
-def _bin_masks(angles: np.ndarray, bins: Sequence[tuple[float, float]]) -> dict[str, np.ndarray]:
+def bin_masks(angles: np.ndarray, bins: Sequence[tuple[float, float]]) -> dict[str, np.ndarray]:
     """Per bin label, which angles fall in it: [lo, hi), the last bin also takes hi."""
     angles = np.asarray(angles, dtype=np.float64)
     masks = {}
@@ -206,7 +206,7 @@ class LoopGroundTruth:
 
     def pairs_by_view_angle(self) -> dict[str, int]:
         """Number of ground-truth pairs per view-angle bin label."""
-        masks = _bin_masks(self.pair_angles(), self.config.angle_bins)
+        masks = bin_masks(self.pair_angles(), self.config.angle_bins)
         return {label: int(mask.sum()) for label, mask in masks.items()}
 
     def summary(self) -> dict:
@@ -643,7 +643,7 @@ def evaluate_candidates(
         average_precision = max_recall = recall = None
 
     gt_pairs = gt.sorted_pairs()
-    gt_masks = _bin_masks(gt.pair_angles(), config.angle_bins)
+    gt_masks = bin_masks(gt.pair_angles(), config.angle_bins)
     found = np.array([p in best for p in gt_pairs], dtype=bool)
     gt_by_bin = {label: int(m.sum()) for label, m in gt_masks.items()}
     found_by_bin = {label: int((m & found).sum()) for label, m in gt_masks.items()}
