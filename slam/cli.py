@@ -242,6 +242,53 @@ def compare_cmd(dataset_dir: Path, out_dir: Path | None, modes: str, config_file
     click.echo(f"report:    {comparison.files['report']}")
 
 
+@cli.command("batch")
+@click.argument("datasets", nargs=-1, type=click.Path(path_type=Path))
+@click.option("--list", "list_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="a file naming dataset folders, one a line (# comments; relative to the file)")
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="batch folder: one compare folder per dataset, batch.json, batch.md, report.html")
+@click.option("--modes", default="none,retrieval,bow,hierarchical", show_default=True,
+              help="comma-separated loop-closure modes")
+@click.option("--experiment", type=click.Choice(["noisy-odometry"]), default=None,
+              help="also run this experiment, one task per seed")
+@click.option("--seeds", type=int, default=None, help="the experiment's seeds [config: experiment.noisy_odometry.seeds]")
+@click.option("--address", default=None, metavar="auto|HOST:PORT",
+              help="an existing Ray cluster (default: a local Ray on this machine's cores)")
+@click.option("--cpus-per-task", type=float, default=1.0, show_default=True, help="CPUs Ray reserves for each task")
+@click.option("--cpus", type=int, default=None, help="cores of the local Ray (default: all)")
+@click.option("--serial", is_flag=True, help="run the tasks one after another in this process (what happens without Ray)")
+@_dataset_options
+@click.option("--max-frames", type=int, default=None, help="process at most this many frames of each dataset")
+@click.option("--no-mesh", is_flag=True, help="skip the TSDF mesh of each mode (faster)")
+@click.option("--no-progress", is_flag=True, help="no progress bar")
+@_handle_errors
+def batch_cmd(datasets: tuple[Path, ...], list_file: Path | None, out_dir: Path, modes: str, experiment: str | None,
+              seeds: int | None, address: str | None, cpus_per_task: float, cpus: int | None, serial: bool,
+              config_file: Path | None, overrides: tuple[str, ...], max_frames: int | None, no_mesh: bool,
+              no_progress: bool, **dataset: Any) -> None:
+    """Compare the loop-closure modes on many datasets at once (Ray tasks): one table across them.
+
+    A dataset that fails becomes an error row and never stops the others; rerunning the same
+    command skips the datasets whose results are complete.
+    """
+    from slam.batch import dataset_paths, run_batch
+    from slam.compare import parse_modes
+
+    config = _limit_frames(_resolve_config(config_file, overrides, **dataset), max_frames)
+    paths = dataset_paths(datasets, list_file)
+    result = run_batch(paths, out_dir, config, parse_modes(modes), mesh=not no_mesh, experiment=experiment,
+                       seeds=seeds, address=address, cpus_per_task=cpus_per_task, cpus=cpus, serial=serial,
+                       progress=not no_progress)
+    click.echo(result.table, nl=False)
+    failed = [n for n, e in result.summary["datasets"].items() if e["status"] == "error"]
+    click.echo(f"results in {result.out_dir} (batch.json, batch.md, report.html, one folder per dataset)")
+    if failed:
+        click.echo(f"{len(failed)} of {len(result.summary['datasets'])} datasets failed: {', '.join(failed)} "
+                   f"(see batch.json; rerun the same command to retry them)", err=True)
+        click.get_current_context().exit(1)
+
+
 @cli.group("experiment")
 def experiment_group() -> None:
     """Experiments of the HUTS paper (see each command's --help)."""

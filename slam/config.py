@@ -621,7 +621,8 @@ class NoisyOdometryConfig(_Closed):
     translation_sigma: float = Field(0.02, ge=0, description="its standard deviation (m)")
     rotation_mean_deg: float = Field(0.0, description="mean of the rotation noise per step and axis (deg)")
     rotation_sigma_deg: float = Field(1.0, ge=0, description="its standard deviation (deg)")
-    seeds: int = Field(5, ge=1, description="noise draws (seeds 0 .. seeds-1); the table averages over them")
+    seeds: int = Field(5, ge=1, description="noise draws (seeds first_seed .. first_seed+seeds-1); the table averages over them")
+    first_seed: int = Field(0, ge=0, description="the first noise seed (`slam-app batch` runs one seed per task)")
     information: Literal["noise", "depth"] = Field(
         "noise",
         description="information of the noisy odometry edges: 'noise' = the inverse of the injected "

@@ -112,18 +112,18 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
             info = [_information(a, b, config) for a, b in zip(keyframes, keyframes[1:])]
         rows: dict[str, list] = {INPUT_ROW: [], **{m: [] for m in modes}}
         kept: dict[str, list[int]] = {m: [] for m in modes}
-        for seed in range(noise.seeds):
+        for draw, seed in enumerate(range(noise.first_seed, noise.first_seed + noise.seeds)):
             steps = noisy_steps(gt, noise, seed)
             noisy = chain(gt[0], steps)
             odometry = [OdometryEdge(k, k + 1, steps[k], info[k]) for k in range(len(steps))]
             rows[INPUT_ROW].append(ape_stats(noisy, gt))
-            if seed == 0:
+            if draw == 0:
                 _write_keyframes(out_dir / "noisy_odometry" / "input.tum", keyframes, noisy)
             for mode in modes:
                 result = optimise_keyframes(noisy, odometry, edges[mode], config.pose_graph)
                 rows[mode].append(ape_stats(result.poses, gt))
                 kept[mode].append(len(result.kept_loops))
-                if seed == 0:
+                if draw == 0:
                     _write_keyframes(out_dir / "noisy_odometry" / f"{mode}.tum", keyframes, result.poses)
         tables["noisy_odometry"] = _table(rows, {m: (len(edges[m]), kept[m]) for m in modes})
         files["noisy"] = atomic_write_text(out_dir / "noisy_odometry.json", json.dumps(tables, indent=2))
@@ -219,10 +219,17 @@ def _table(rows: dict[str, list[ErrorStats]], loops: dict[str, tuple[int, list[i
     return table
 
 
+def _seed_text(noise: NoisyOdometryConfig) -> str:
+    if noise.first_seed == 0:
+        return f"{noise.seeds} seeds"
+    last = noise.first_seed + noise.seeds - 1
+    return f"seed {last}" if noise.seeds == 1 else f"seeds {noise.first_seed}-{last}"
+
+
 def format_experiment(tables: dict[str, dict[str, dict]], noise: NoisyOdometryConfig, keyframes: int) -> str:
     titles = {"noisy_odometry": f"Ground-truth odometry + noise (translation N({noise.translation_mean}, "
                                 f"{noise.translation_sigma}) m, rotation N({noise.rotation_mean_deg}, "
-                                f"{noise.rotation_sigma_deg}) deg per step and axis; {noise.seeds} seeds; "
+                                f"{noise.rotation_sigma_deg}) deg per step and axis; {_seed_text(noise)}; "
                                 f"{keyframes} keyframes)",
               "real_odometry": "The dataset's own (tracked) odometry"}
     lines = []
