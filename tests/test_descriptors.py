@@ -514,3 +514,21 @@ def test_state_dicts_that_do_not_fit_are_refused(tmp_path):
         load_backbone("mobilenet_v2", tmp_path / "junk.pth")
     with pytest.raises(SlamError, match="resnet50.*IMAGENET1K"):
         load_backbone("resnet50", None)
+
+
+def test_bow_vocabulary_is_fitted_on_first_use_with_the_words_an_eager_fit_gives(vlad_run, tmp_path):
+    # The hierarchical and retrieval modes never use the BoW vocabulary, so a vlad run fits it
+    # only when asked (seconds for 1000 words); the lazy fit is the same seeded fit as the bow
+    # method's eager one, so both give the same words, also after a round trip through the cache.
+    keyframes, cache = vlad_run["keyframes"], tmp_path / "cache"
+    lazy = describe_keyframes(keyframes, vlad_run["config"], cache_dir=cache)
+    assert not lazy.has_bow
+    eager = describe_keyframes(keyframes, vlad_run["config"].model_copy(update={"method": "bow"}), cache_dir=cache)
+    assert eager.has_bow
+    reloaded = describe_keyframes(keyframes, vlad_run["config"], cache_dir=cache)   # from the cache, still lazy
+    assert not reloaded.has_bow
+    for d in (lazy, reloaded):
+        for a, b in zip(d.words, eager.words):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(d.bow.idf, eager.bow.idf)
+        assert d.has_bow

@@ -32,7 +32,7 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -288,7 +288,10 @@ class KeyframeDescriptors:
     bow: the BoW vocabulary (idf, ``vector(words)``, ``score``);
     config_key: hash identifying config + keyframes (the cache key);
     keyframe_ids: (K,) int64 ids of the keyframes described;
-    pca: the whitening applied to the global descriptors, None if ``pca_dim`` is None.
+    pca: the whitening applied to the global descriptors, None if ``pca_dim`` is None;
+    bow_config: when ``bow`` / ``words`` are not given, the settings they are fitted with on first
+    use (the same seeded fit as at description time, so the same words): only the bag-of-words
+    detector and the ``bow`` method need them, and a 1000-word vocabulary costs seconds a run.
     """
 
     method: str
@@ -296,14 +299,42 @@ class KeyframeDescriptors:
     local_descriptors: list[np.ndarray]
     keypoints: list[np.ndarray]
     vlad: VladEncoder
-    words: list[np.ndarray]
-    bow: BowVocabulary
     config_key: str
     keyframe_ids: Optional[np.ndarray] = None
     pca: Optional[PcaWhitening] = None
+    words_given: InitVar[Optional[list[np.ndarray]]] = None
+    bow_given: InitVar[Optional[BowVocabulary]] = None
+    bow_config: Optional[DescriptorConfig] = field(default=None, repr=False)
+    _bow: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, init=False, repr=False)
+
+    def __post_init__(self, words_given, bow_given) -> None:
+        if (words_given is None) != (bow_given is None):
+            raise ValueError("give both words and bow, or neither")
+        if bow_given is not None:
+            self._bow = (bow_given, words_given)
+        elif self.bow_config is None:
+            raise ValueError("without bow and words, bow_config says how to fit them")
 
     def __len__(self) -> int:
         return len(self.global_descriptors)
+
+    @property
+    def bow(self) -> BowVocabulary:
+        return self._bag()[0]
+
+    @property
+    def words(self) -> list[np.ndarray]:
+        return self._bag()[1]
+
+    @property
+    def has_bow(self) -> bool:
+        """Whether the BoW vocabulary and words exist yet (else the first use fits them)."""
+        return self._bow is not None
+
+    def _bag(self) -> tuple[BowVocabulary, list[np.ndarray]]:
+        if self._bow is None:
+            self._bow = _bag_of_words(self.local_descriptors, self.bow_config)
+        return self._bow
 
 
 # -- global descriptors by name -------------------------------------------------------------------
@@ -313,9 +344,8 @@ class _Described:
 
     keyframes: Sequence[Keyframe]
     local: list[np.ndarray]
-    words: list[np.ndarray]
     vlad: VladEncoder
-    bow: BowVocabulary
+    bag: Optional[tuple[BowVocabulary, list[np.ndarray]]]   # only for the bow method
     config: DescriptorConfig
     progress: bool
 
@@ -325,7 +355,8 @@ def _vlad_globals(d: _Described) -> np.ndarray:
 
 
 def _bow_globals(d: _Described) -> np.ndarray:
-    v = d.bow.vectors(d.words)
+    bow, words = d.bag
+    v = bow.vectors(words)
     norms = np.linalg.norm(v, axis=1, keepdims=True)
     return np.divide(v, norms, out=np.zeros_like(v), where=norms > 0).astype(np.float32)
 
@@ -372,7 +403,7 @@ def describe_keyframes(
     key = config_key(config, fingerprint)
     cache = None if cache_dir is None else Path(cache_dir) / f"descriptors-{key[:20]}.npz"
     if cache is not None:
-        cached = _load_descriptors(cache, key)
+        cached = _load_descriptors(cache, key, config)
         if cached is not None:
             log.info("descriptors of %d keyframes read from cache %s", len(keyframes), cache)
             return cached
@@ -380,8 +411,9 @@ def describe_keyframes(
 
     start = time.perf_counter()
     keypoints, local = _local_features(keyframes, config, fingerprint, cache_dir, progress)
-    vlad, bow, words = _vocabularies(local, config)
-    described = _Described(keyframes, local, words, vlad, bow, config, progress)
+    vlad = _vlad_vocabulary(local, config)
+    bag = _bag_of_words(local, config) if config.method == "bow" else None
+    described = _Described(keyframes, local, vlad, bag, config, progress)
     global_descriptors = GLOBAL_METHODS[config.method](described)
     pca = _whitening(global_descriptors, config.pca_dim)
     if pca is not None:
@@ -392,11 +424,12 @@ def describe_keyframes(
         local_descriptors=local,
         keypoints=keypoints,
         vlad=vlad,
-        words=words,
-        bow=bow,
         config_key=key,
         keyframe_ids=np.array([kf.id for kf in keyframes], dtype=np.int64),
         pca=pca,
+        words_given=None if bag is None else bag[1],
+        bow_given=None if bag is None else bag[0],
+        bow_config=config,
     )
     log.info("described %d keyframes (%s, D=%d) in %.1f s", len(keyframes), config.method,
              result.global_descriptors.shape[1], time.perf_counter() - start)
@@ -490,18 +523,25 @@ def fit_centres(local: Sequence[np.ndarray], size: int, samples: int, seed: int,
     return model.cluster_centers_.astype(np.float32)
 
 
-def _vocabularies(local: list[np.ndarray], config: DescriptorConfig
-                  ) -> tuple[VladEncoder, BowVocabulary, list[np.ndarray]]:
-    """The VLAD encoder, the BoW vocabulary and the BoW words of every keyframe."""
-    vlad_centres = bow_centres = bow_idf = None
+def _vlad_vocabulary(local: list[np.ndarray], config: DescriptorConfig) -> VladEncoder:
+    """The VLAD encoder: from ``vocabulary_file`` when it holds VLAD centres, else fitted."""
+    vlad_centres = None
     if config.vocabulary_file is not None:
-        vlad_centres, bow_centres, bow_idf = _read_vocabulary_file(Path(config.vocabulary_file), config)
+        vlad_centres, _, _ = _read_vocabulary_file(Path(config.vocabulary_file), config)
     if vlad_centres is None:
         start = time.perf_counter()
         vlad_centres = fit_centres(local, config.vocabulary_size, config.vocabulary_samples, config.seed,
                                    minibatch=False)
         log.info("fitted a %d-word VLAD vocabulary on the keyframes in %.1f s", config.vocabulary_size,
                  time.perf_counter() - start)
+    return VladEncoder(vlad_centres, config.intra_normalise, config.power_normalise)
+
+
+def _bag_of_words(local: list[np.ndarray], config: DescriptorConfig) -> tuple[BowVocabulary, list[np.ndarray]]:
+    """The BoW vocabulary (from ``vocabulary_file`` or fitted) and the words of every keyframe."""
+    bow_centres = bow_idf = None
+    if config.vocabulary_file is not None:
+        _, bow_centres, bow_idf = _read_vocabulary_file(Path(config.vocabulary_file), config)
     if bow_centres is None:
         start = time.perf_counter()
         size = config.bow_vocabulary_size
@@ -514,13 +554,12 @@ def _vocabularies(local: list[np.ndarray], config: DescriptorConfig
             size = total // 2
         bow_centres = fit_centres(local, size, config.vocabulary_samples, config.seed + 1, minibatch=True)
         log.info("fitted a %d-word BoW vocabulary on the keyframes in %.1f s", size, time.perf_counter() - start)
-    vlad = VladEncoder(vlad_centres, config.intra_normalise, config.power_normalise)
     words = [_nearest_centre(x, bow_centres) for x in local]
     if bow_idf is None:
         bow = BowVocabulary.with_idf_from(bow_centres, words)
     else:
         bow = BowVocabulary(bow_centres, bow_idf)
-    return vlad, bow, words
+    return bow, words
 
 
 def save_vocabulary_file(path: Path, vlad: VladEncoder, bow: BowVocabulary) -> Path:
@@ -636,13 +675,12 @@ def _save_descriptors(path: Path, d: KeyframeDescriptors, config: DescriptorConf
         offsets=offsets,
         local=np.concatenate(d.local_descriptors).astype(np.float32),
         keypoints=np.concatenate(d.keypoints).astype(np.float32),
-        words=np.concatenate(d.words).astype(np.int32),
         keyframe_ids=d.keyframe_ids,
         vlad_centres=d.vlad.centres,
         vlad_flags=np.array([d.vlad.intra_normalise, d.vlad.power_normalise]),
-        bow_centres=d.bow.centres,
-        bow_idf=d.bow.idf,
     )
+    if d.has_bow:  # else a later run fits them again when it needs them
+        arrays.update(words=np.concatenate(d.words).astype(np.int32), bow_centres=d.bow.centres, bow_idf=d.bow.idf)
     if d.pca is not None:
         arrays.update(pca_mean=d.pca.mean, pca_components=d.pca.components, pca_scale=d.pca.scale)
     with atomic_path(path) as tmp:
@@ -650,7 +688,7 @@ def _save_descriptors(path: Path, d: KeyframeDescriptors, config: DescriptorConf
     log.info("descriptors cached in %s", path)
 
 
-def _load_descriptors(path: Path, key: str) -> Optional[KeyframeDescriptors]:
+def _load_descriptors(path: Path, key: str, config: DescriptorConfig) -> Optional[KeyframeDescriptors]:
     """The cached descriptors at ``path`` if it exists and was made with ``key``, else None."""
     if not path.is_file():
         return None
@@ -662,6 +700,7 @@ def _load_descriptors(path: Path, key: str) -> Optional[KeyframeDescriptors]:
                 return None
             offsets = data["offsets"]
             flags = data["vlad_flags"]
+            bag = "bow_centres" in data.files
             pca = None
             if "pca_mean" in data.files:
                 pca = PcaWhitening(data["pca_mean"], data["pca_components"], data["pca_scale"])
@@ -671,11 +710,12 @@ def _load_descriptors(path: Path, key: str) -> Optional[KeyframeDescriptors]:
                 local_descriptors=_split(data["local"], offsets),
                 keypoints=_split(data["keypoints"], offsets),
                 vlad=VladEncoder(data["vlad_centres"], bool(flags[0]), bool(flags[1])),
-                words=_split(data["words"], offsets),
-                bow=BowVocabulary(data["bow_centres"], data["bow_idf"]),
                 config_key=key,
                 keyframe_ids=data["keyframe_ids"],
                 pca=pca,
+                words_given=_split(data["words"], offsets) if bag else None,
+                bow_given=BowVocabulary(data["bow_centres"], data["bow_idf"]) if bag else None,
+                bow_config=config,
             )
     except (OSError, KeyError, ValueError) as exc:
         log.warning("descriptor cache %s is unreadable (%s); rebuilding", path, exc)

@@ -247,11 +247,15 @@ class Verifier:
         method = odometry.Method.Hybrid if hybrid else odometry.Method.PointToPlane
         distance = cfg.icp_max_distance * widen
         try:
-            result = odometry.rgbd_odometry_multi_scale(
-                source.rgbd, target.rgbd, o3c.Tensor(kf_source.intrinsics.matrix, o3c.float64), o3c.Tensor(init),
-                1000.0, cfg.depth_max, [odometry.OdometryConvergenceCriteria(n) for n in cfg.icp_iterations],
-                method, odometry.OdometryLossParams(distance, distance, 0.1),  # Huber at the cut-off: L2 within it
-            )
+            # Huber at the cut-off, i.e. L2 within it: Open3D warns that it "degenerates to L2",
+            # which is the intent, so its warnings are kept off the user's terminal.
+            with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+                result = odometry.rgbd_odometry_multi_scale(
+                    source.rgbd, target.rgbd, o3c.Tensor(kf_source.intrinsics.matrix, o3c.float64),
+                    o3c.Tensor(init), 1000.0, cfg.depth_max,
+                    [odometry.OdometryConvergenceCriteria(n) for n in cfg.icp_iterations],
+                    method, odometry.OdometryLossParams(distance, distance, 0.1),
+                )
         except RuntimeError as exc:  # a singular system: no correspondences
             log.debug("dense icp failed: %s", str(exc).splitlines()[0][:200])
             return None
