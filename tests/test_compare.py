@@ -4,6 +4,7 @@ tracking, the per-mode folders, the comparison files and report, and the experim
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,10 @@ FAST = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "mapping.voxel_size
 NEAR = ["loops.retrieval.temporal_window_s=0.3", "loops.bow.temporal_window_s=0.3", "verify.max_candidates=3",
         "tracking.keyframe_max_gap=5"]
 MODES = ["none", "retrieval", "bow", "hierarchical"]
-REQUIRED = {"ate_rmse", "ate_max", "candidates", "verified", "verified_false", "accepted", "pruned", "inconsistent",
-            "time_s"}
+# Every key comparison.json documents (README, slam.compare's docstring): scripts read these names.
+REQUIRED = {"ate_rmse", "ate_mean", "ate_max", "ate_tracking_only", "candidates", "tried", "verified", "verified_true",
+            "verified_false", "accepted", "accepted_false", "pruned", "inconsistent", "loop_precision", "loop_recall",
+            "candidate_average_precision", "edges_by_view_angle", "time_s", "stage_s", "keyframes", "run_dir"}
 
 
 @pytest.fixture(scope="module")
@@ -352,3 +355,10 @@ def test_report_opens_in_a_real_browser(comparison):
     image = cv2.imread(str(shot))
     assert image is not None and image.shape[:2] == (3000, 1400)
     assert image.std() > 20  # text, tables and plots, not an empty page
+
+
+def test_the_readme_documents_every_comparison_key_the_tests_require():
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start = text.index("`comparison.json` (mode ->")
+    documented = set(re.findall(r"`([a-z_]+)`", text[start:text.index("rewritten after each mode", start)]))
+    assert REQUIRED <= documented, REQUIRED - documented
