@@ -183,3 +183,16 @@ def tiny_dataset(tmp_path: Path) -> Callable[..., tuple[Path, TinyScene]]:
         return write_tiny_dataset(root, layout, scene, **options), scene
 
     return make
+
+
+# The longest modules first (their tests' total seconds, measured with --durations=0): with
+# pytest-xdist's --dist loadscope each module runs on one worker, and starting the long ones
+# first keeps the two workers busy to the end instead of leaving one alone with the last long
+# module. Order only; every test still runs.
+LONGEST_MODULES_FIRST = ("test_loop_closure_e2e.py", "test_batch.py", "test_compare.py", "test_pipeline.py",
+                         "test_synth.py", "test_tracking.py", "test_loop_study.py", "test_descriptors.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
