@@ -480,13 +480,18 @@ def _run_ray(ray, todo: list[BatchTask], finished: Callable, address: Optional[s
         remote = ray.remote(num_cpus=cpus_per_task, max_retries=0)(run_task)
         queue = list(todo)
         pending: dict = {}
+        shown: list[str] = []
         try:
             while queue or pending:
                 while queue and len(pending) < slots:
                     task = queue.pop(0)
                     pending[remote.remote(task)] = task
-                started([t.key for t in pending.values()])
-                ready, _ = ray.wait(list(pending), num_returns=1)
+                running = [t.key for t in pending.values()]
+                if running != shown:
+                    started(running)
+                    shown = running
+                # a bounded wait, so that Ctrl-C reaches this loop within a second
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
                 for ref in ready:
                     task = pending.pop(ref)
                     try:

@@ -197,7 +197,7 @@ class _FakeRay:
             return Remote
         return wrap
 
-    def wait(self, refs, num_returns=1):
+    def wait(self, refs, num_returns=1, timeout=None):
         self.most_pending = max(self.most_pending, len(refs))
         return refs[:num_returns], refs[num_returns:]
 
