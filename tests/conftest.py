@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -23,8 +24,19 @@ from slam.types import Intrinsics, Trajectory
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA_DIR = REPO_ROOT.parent / "shared" / "data"
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
 # Unix time of the first frame of the hand-made TUM folders (TUM stamps look like this).
 TUM_T0 = 1305031100.0
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG from its IHDR chunk, after checking the signature and chunk type
+    (a plot test asserts a real picture of a sensible size, not just a file)."""
+    head = Path(path).read_bytes()[:24]
+    assert head[:8] == PNG_SIGNATURE, f"{Path(path).name} is not a PNG"
+    assert head[12:16] == b"IHDR", f"{Path(path).name} has no IHDR chunk"
+    return struct.unpack(">II", head[16:24])
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,6 @@ One rendered room clip (160x120, 24 frames, made by `slam-app synth` itself) ser
 from __future__ import annotations
 
 import json
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
+from conftest import png_size
 from slam import pipeline
 from slam.cli import cli
 from slam.io.trajectory import read_tum
@@ -31,13 +31,6 @@ def run(*args: str):
 
 def _sets(items: list[str]) -> list[str]:
     return [a for item in items for a in ("--set", item)]
-
-
-def _png_size(path: Path) -> tuple[int, int]:
-    """(width, height) of a PNG, from its header (asserting it is one)."""
-    head = path.read_bytes()[:24]
-    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
-    return struct.unpack(">II", head[16:24])
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +96,7 @@ def test_evaluate_with_an_explicit_ground_truth_writes_plots(processed, clip):
     metrics = json.loads((out / "metrics.json").read_text())
     assert 0 < metrics["ate"]["rmse"] < 0.05
     for name in ("trajectory_top.png", "trajectory_side.png"):
-        width, height = _png_size(out / name)
+        width, height = png_size(out / name)
         assert width >= 300 and height >= 200
     bad = run("evaluate", str(out), "--gt", str(clip / "missing.txt"))
     assert bad.exit_code == 1 and "missing.txt" in bad.output

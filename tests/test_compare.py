@@ -12,6 +12,7 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
+from conftest import png_size
 from slam.cli import cli
 from slam.compare import compare_modes, parse_modes
 from slam.config import NoisyOdometryConfig, load_config
@@ -93,8 +94,11 @@ def test_each_mode_has_a_full_run_folder(comparison):
 def test_report_and_pictures(comparison):
     out = comparison.out_dir
     pictures = ("trajectories.png", "topology.png", "meshes.png", "pr_curves.png", "view_angles.png")
-    for name in ("comparison.md", "report.html", *pictures):
+    for name in ("comparison.md", "report.html"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for name in pictures:
+        width, height = png_size(out / name)
+        assert width >= 400 and height >= 300, (name, width, height)
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == len(pictures)  # self-contained: every picture embedded
     assert "http://" not in page and "https://" not in page  # nothing fetched when opened offline
@@ -175,7 +179,8 @@ def test_noisy_odometry_experiment_end_to_end(room, tmp_path):
     assert "real_odometry" in result.tables
     saved = json.loads((tmp_path / "exp" / "noisy_odometry.json").read_text())
     assert saved["noisy_odometry"]["bow"]["ape_mean"] == pytest.approx(noisy["bow"]["ape_mean"])
-    assert (tmp_path / "exp" / "ape.png").is_file()
+    width, height = png_size(tmp_path / "exp" / "ape.png")
+    assert width >= 400 and height >= 300
     assert len(read_tum(tmp_path / "exp" / "noisy_odometry" / "input.tum")) == len(
         read_tum(tmp_path / "exp" / "noisy_odometry" / "bow.tum"))
     assert "APE mean" in (tmp_path / "exp" / "noisy_odometry.md").read_text()

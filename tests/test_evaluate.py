@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import json
-import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import png_size
 from slam.errors import SlamError
 from slam.eval.evaluate import evaluate_run, format_evaluation, plot_trajectory
 from slam.eval.metrics import absolute_trajectory_error
 from slam.io.trajectory import read_tum, write_tum
 from slam.types import Trajectory
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 EARLIER_METRICS = {"tracking": {"keyframes": 42}, "time_s": {"tracking": 12.5}}
 
 
@@ -65,14 +64,6 @@ def _make_run(run_dir: Path, estimate: Trajectory | None, dataset: Path | None) 
     return run_dir
 
 
-def _png_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the IHDR chunk, after checking the signature and chunk type."""
-    head = path.read_bytes()[:24]
-    assert head[:8] == PNG_SIGNATURE, f"{path.name} is not a PNG"
-    assert head[12:16] == b"IHDR"
-    return struct.unpack(">II", head[16:24])
-
-
 def test_evaluate_run_merges_metrics_and_draws_two_plots(tmp_path, fr2_desk, fr2_gt):
     estimate = _estimate(fr2_gt)
     run_dir = _make_run(tmp_path / "run", estimate, fr2_desk)
@@ -105,7 +96,7 @@ def test_evaluate_run_merges_metrics_and_draws_two_plots(tmp_path, fr2_desk, fr2
     assert evaluation["plots"] == ["trajectory_top.png", "trajectory_side.png"]
     for path in result.plots:
         assert path.parent == run_dir and path.is_file()
-        width, height = _png_size(path)
+        width, height = png_size(path)
         assert 300 <= width <= 3000 and 300 <= height <= 3000
     # nothing half-written is left behind
     assert sorted(p.name for p in run_dir.iterdir()) == [

@@ -11,6 +11,7 @@ import open3d as o3d
 import pytest
 from sklearn.metrics import average_precision_score
 
+from conftest import png_size
 from slam.config import LoopEvalConfig, SlamConfig
 from slam.eval.loops import (
     LoopGroundTruth,
@@ -328,7 +329,8 @@ def test_no_candidates_gives_zero_not_a_crash(hand_gt, tmp_path):
     json.dumps(m.to_dict(), allow_nan=False)
     assert "| none | 0 | 0 | – | 0.000 | 0.000 | 0.000 |" in format_loop_table({"none": m})
     plot_pr_curves({"none": m}, tmp_path / "pr.png")
-    assert (tmp_path / "pr.png").stat().st_size > 0
+    width, height = png_size(tmp_path / "pr.png")
+    assert width >= 300 and height >= 200
 
 
 def test_no_gt_pairs_is_reported_without_division_by_zero(tmp_path):

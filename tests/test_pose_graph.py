@@ -17,7 +17,6 @@ from slam.backend.pose_graph import (
     edge_residuals,
     graph_poses,
     optimise_keyframes,
-    optimise_pose_graph,
     propagate_to_frames,
     read_g2o,
     write_g2o,

@@ -583,15 +583,15 @@ def _read_vocabulary_file(path: Path, config: DescriptorConfig):
     if vlad_centres is None and bow_centres is None:
         raise SlamError(f"descriptors.vocabulary_file {path} holds neither vlad_centres nor bow_centres "
                         f"(write it with save_vocabulary_file)")
-    for name, centres, size, field in (("VLAD", vlad_centres, config.vocabulary_size, "vocabulary_size"),
+    for name, centres, size, option in (("VLAD", vlad_centres, config.vocabulary_size, "vocabulary_size"),
                                        ("BoW", bow_centres, config.bow_vocabulary_size, "bow_vocabulary_size")):
         if centres is None:
             continue
         if centres.ndim != 2 or centres.shape[1] != DESCRIPTOR_DIM:
             raise SlamError(f"{name} centres in {path} have shape {centres.shape}, expected (words, 128)")
         if len(centres) != size:
-            raise SlamError(f"{path} has a {len(centres)}-word {name} vocabulary but descriptors.{field} is "
-                            f"{size}; set descriptors.{field}={len(centres)}")
+            raise SlamError(f"{path} has a {len(centres)}-word {name} vocabulary but descriptors.{option} is "
+                            f"{size}; set descriptors.{option}={len(centres)}")
     idf = arrays.get("bow_idf")
     if bow_centres is not None and idf is not None and len(idf) != len(bow_centres):
         raise SlamError(f"{path}: {len(bow_centres)} BoW words but {len(idf)} idf weights")
