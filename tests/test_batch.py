@@ -259,3 +259,17 @@ def test_address_without_ray_is_a_clear_error(monkeypatch, tmp_path, folders):
     res = CliRunner().invoke(cli, ["batch", str(folders[0]), "-o", str(tmp_path / "o"), "--address", "auto"])
     assert res.exit_code == 1
     assert "needs Ray, which is not installed" in res.stderr
+
+
+def test_mean_ate_ratio_to_none_averages_the_datasets_that_have_both():
+    datasets = {
+        "a": {"modes": {"none": {"ate_rmse": 0.10}, "hierarchical": {"ate_rmse": 0.05}}},
+        "b": {"modes": {"none": {"ate_rmse": 0.20}, "hierarchical": {"ate_rmse": 0.20}, "bow": {"ate_rmse": 0.30}}},
+        "c": {"modes": {"hierarchical": {"ate_rmse": 0.01}}},           # no none: no ratio
+        "d": {"modes": {}, "status": "error"},
+        "e": {"modes": {"none": {"ate_rmse": 0.10}, "hierarchical": {"ate_rmse": None}}},
+    }
+    ratios = batch.mean_ate_ratios(datasets)
+    assert ratios["hierarchical"] == {"mean": pytest.approx(0.75), "datasets": 2}
+    assert ratios["bow"] == {"mean": pytest.approx(1.5), "datasets": 1}
+    assert ratios["none"] == {"mean": pytest.approx(1.0), "datasets": 3}

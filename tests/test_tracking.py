@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from slam.config import DatasetConfig, TrackingConfig
-from slam.eval.metrics import absolute_trajectory_error
+from slam.eval.metrics import absolute_trajectory_error, relative_pose_error
 from slam.frontend.tracking import track_dataset
 from slam.io import open_dataset
 from slam.types import Trajectory
@@ -47,6 +47,12 @@ def _ate(output, ds, order=None):
     return absolute_trajectory_error(Trajectory(output.timestamps, output.frame_poses), gt).stats
 
 
+def _rotation_rpe(poses, output, ds, frames: int = 10) -> float:
+    """RMS rotation error (deg) over pairs ``frames`` apart of ``poses`` at ``output``'s stamps."""
+    gt = Trajectory(ds.timestamps, ds.frame_poses)
+    return relative_pose_error(Trajectory(output.timestamps, poses), gt, frames, "frames").rotation_deg.rmse
+
+
 @pytest.fixture(scope="module")
 def rpy60_tracked(rpy60):
     return track_dataset(rpy60, TrackingConfig())
@@ -55,9 +61,17 @@ def rpy60_tracked(rpy60):
 def test_tracks_fast_rotations_of_fr1_rpy(rpy60, rpy60_tracked):
     out = rpy60_tracked
     assert out.lost_frames == 0 and out.segments == 1
-    # The first 4 s of fr1_rpy turn up to 10 degrees per frame; dense odometry without a
-    # feature guess drifts by decimetres here.
-    assert _ate(out, rpy60).rmse < 0.08
+    # The first 4 s of fr1_rpy turn up to 10 degrees per frame on the spot: rotation is what
+    # this segment measures. The 10-frame rotation error must be a small fraction of that of a
+    # camera that never turns (3.7 deg against 38.8 deg measured).
+    still, moving = _rotation_rpe(np.tile(np.eye(4), (len(out.timestamps), 1, 1)), out, rpy60), \
+        _rotation_rpe(out.frame_poses, out, rpy60)
+    assert still > 30.0
+    assert moving < 0.15 * still, (moving, still)
+    # Translation is not measurable here: the camera moves 0.039 m (RMS about its mean), and
+    # the tracked ATE, 0.038 m, is that of no translation at all (0.039 m). Rendered walks bound
+    # it (test_pipeline.py); this only checks that it does not run away.
+    assert _ate(out, rpy60).rmse < 0.06
     assert 5 <= len(out.keyframes) <= 40
     assert out.keyframes[0].frame_index == 0
     assert all(l.kind == "odometry" for l in out.links)
@@ -87,6 +101,7 @@ def test_zero_depth_frames_are_lost_not_chained(rpy60):
     assert all(s in ("first", "dense", "degenerate", "features") for k, s in enumerate(out.statuses)
                if k not in broken)
     assert _ate(out, rpy60).rmse < 0.05
+    assert _rotation_rpe(out.frame_poses, out, rpy60) < 6.0   # 3.7 deg without the broken frames
     # No keyframe is anchored on a predicted pose.
     assert not any(kf.frame_index in broken for kf in out.keyframes)
 
