@@ -16,7 +16,9 @@ import pytest
 from slam.config import load_config
 from slam.errors import SlamError
 from slam.io import open_dataset
+from slam.eval.metrics import absolute_trajectory_error
 from slam.io.trajectory import read_tum
+from slam.types import Trajectory
 from slam.pipeline import check_out_dir, default_out_dir, run
 from slam.synth import render_dataset
 
@@ -130,7 +132,13 @@ def test_heavy_depth_noise_still_finishes(room, tmp_path):
         cv2.imwrite(str(path), np.clip(noisy, 0, 65535).astype(np.uint16))
     result = _run(data, tmp_path / "run")
     _check_outputs(result, 45)
-    assert np.isfinite(result.metrics["ate"]["rmse"])
+    # 3 % depth noise and 30 % of the pixels gone: much worse than the clean clip (0.099 m
+    # against a spread of 0.175 m measured), but better than a camera that never moves, whose
+    # ATE is the path's spread.
+    ds = open_dataset(room)
+    still = Trajectory(ds.timestamps, np.tile(np.eye(4), (len(ds), 1, 1)))
+    spread = absolute_trajectory_error(still, Trajectory(ds.timestamps, ds.frame_poses)).stats.rmse
+    assert result.metrics["ate"]["rmse"] < 0.75 * spread, (result.metrics["ate"]["rmse"], spread)
 
 
 def test_one_frame_is_a_clear_error_and_two_frames_work(room, tmp_path):
@@ -149,8 +157,14 @@ def test_sparse_real_keyframes_of_fr3_cabinet(data_dir, tmp_path):
     result.given_config = config
     metrics = _check_outputs(result, 58)
     # 0.23 m and 17 degrees between frames, low texture: it must finish and say how it went.
-    assert sum(metrics["tracking"]["statuses"].values()) == 58
-    assert np.isfinite(metrics["ate"]["rmse"])
+    statuses = metrics["tracking"]["statuses"]
+    assert sum(statuses.values()) == 58
+    assert metrics["tracking"]["lost_frames"] == statuses.get("lost", 0) + statuses.get("new_segment", 0)
+    # and beat a camera that never moves (ATE 1.28 m): today by a quarter (0.96 m), with most
+    # frames reported lost, so this bound is loose on purpose; it fails a tracker gone astray.
+    still = Trajectory(ds.timestamps, np.tile(np.eye(4), (len(ds), 1, 1)))
+    gt = Trajectory(ds.timestamps, ds.frame_poses)
+    assert metrics["ate"]["rmse"] < 0.85 * absolute_trajectory_error(still, gt).stats.rmse
 
 
 def test_output_folder_is_never_inside_the_dataset(room, tmp_path):
