@@ -540,14 +540,9 @@ def _link_session(ray, out_dir: Path) -> None:
 
 def _attach_log(path: Path) -> logging.Handler:
     """batch.log, appended to (a rerun adds to the first run's log)."""
-    handler = logging.FileHandler(path, mode="a")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler.setLevel(logging.INFO)
-    logger = logging.getLogger("slam")
-    logger.addHandler(handler)
-    if logger.level == logging.NOTSET or logger.level > logging.INFO:
-        logger.setLevel(logging.INFO)
-    return handler
+    from slam.pipeline import attach_run_log
+
+    return attach_run_log(path, mode="a", level=logging.INFO)
 
 
 def _progress(total: int, initial: int, enabled: bool):

@@ -549,10 +549,11 @@ def _versions() -> dict:
     return versions
 
 
-def attach_run_log(path: Path) -> logging.Handler:
-    handler = logging.FileHandler(path, mode="w")
+def attach_run_log(path: Path, mode: str = "w", level: int = logging.DEBUG) -> logging.Handler:
+    """The "slam" logger's records from ``level`` on into ``path`` (``mode`` "a" appends)."""
+    handler = logging.FileHandler(path, mode=mode)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler.setLevel(logging.DEBUG)
+    handler.setLevel(level)
     logger = logging.getLogger("slam")
     logger.addHandler(handler)
     if logger.level == logging.NOTSET or logger.level > logging.INFO:
