@@ -121,7 +121,10 @@ def make_tasks(datasets: list[Path], out_dir: Path, config: SlamConfig, modes: l
     n_seeds = seeds if seeds is not None else noise.seeds
     if n_seeds < 1:
         raise SlamError("--seeds must be at least 1")
+    from slam.pipeline import check_out_dir
+
     for path in datasets:
+        check_out_dir(out_dir, path)
         name = path.name or "dataset"
         if name in names:
             k = 2

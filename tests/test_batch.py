@@ -243,6 +243,8 @@ def test_dataset_list_names_and_task_keys(folders, tmp_path):
         dataset_paths([], tmp_path / "missing.txt")
     with pytest.raises(SlamError, match="--seeds needs --experiment"):
         make_tasks(paths, tmp_path, load_config(None), ["none"], seeds=3)
+    with pytest.raises(SlamError, match="inside the dataset folder"):
+        make_tasks(paths, folders[0] / "runs", load_config(None), ["none"])
 
 
 def test_a_task_on_a_path_this_node_cannot_see_says_so(tmp_path):
