@@ -66,6 +66,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 # Random pairs drawn to estimate a percentile threshold.
+_DOT_CHUNK = 1024  # pairs per chunk of percentile_threshold's dot products
 _PERCENTILE_SAMPLE = 200_000
 
 
@@ -443,7 +444,13 @@ def percentile_threshold(x: np.ndarray, times_start: np.ndarray, times_end: np.n
     if not keep.any():
         return None
     a, b = a[keep], b[keep]
-    sims = np.einsum("ij,ij->i", x[a], x[b])
+    # Row-wise dot products in chunks: gathering x[a] and x[b] whole took two (pairs x D) arrays,
+    # ~1 GB each for 29 000 pairs of 8192-D VLADs, and most of the detection time. Each row's
+    # product is computed exactly as before, so the threshold is the same to the bit.
+    sims = np.empty(len(a), dtype=np.result_type(x.dtype, np.float32))
+    for start in range(0, len(a), _DOT_CHUNK):
+        rows = slice(start, start + _DOT_CHUNK)
+        sims[rows] = np.einsum("ij,ij->i", x[a[rows]], x[b[rows]])
     return float(np.percentile(sims, percentile))
 
 
