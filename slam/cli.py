@@ -370,14 +370,18 @@ _SENSOR_HELP = ("sensor defects preset: ideal (one perfect camera), kinect-regis
 @click.option("--height", type=int, default=480, show_default=True)
 @click.option("--format", "layout", default="tum", show_default=True, help="layout to write: tum, icl_nuim, seven_scenes, redwood, generic")
 @click.option("--sensor", default="ideal", show_default=True, callback=_check_sensor, help=_SENSOR_HELP)
+@click.option("--stride", type=int, default=1, show_default=True,
+              help="render every n-th frame of the walk (a 30/n Hz recording)")
 @_handle_errors
 def synth_cmd(out_dir: Path, scene: str, seed: int, n_frames: int | None, width: int, height: int, layout: str,
-              sensor: str) -> None:
+              sensor: str, stride: int) -> None:
     """Render a synthetic RGB-D sequence with ground truth and loops into OUT_DIR."""
     from slam.synth import render_dataset
 
+    if stride < 1:
+        raise SlamError("--stride must be at least 1")
     result = render_dataset(out_dir, scene=scene, seed=seed, width=width, height=height,
-                            n_frames=n_frames, layout=layout, progress=True, sensor=sensor)
+                            n_frames=n_frames, layout=layout, progress=True, sensor=sensor, stride=stride)
     click.echo(
         f"rendered {result.n_frames} frames of scene {scene!r} (seed {seed}, sensor {sensor}) at {width}x{height} "
         f"in {result.seconds:.1f} s ({result.frames_per_second:.1f} frames/s) -> {result.out_dir}"

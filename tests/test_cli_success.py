@@ -2,7 +2,7 @@
 something, and the options every dataset command shares (--format, --first, --max-depth,
 --config, --set, --max-frames), -v and Ctrl-C's exit code.
 
-One rendered room clip (160x120, 24 frames, made by `slam-app synth` itself) serves them all.
+One rendered room clip (160x120, every 2nd of 48 frames, made by `slam-app synth` itself) serves them all.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from click.testing import CliRunner
@@ -36,14 +37,17 @@ def _sets(items: list[str]) -> list[str]:
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "room"
-    result = run("synth", str(out), "--scene", "room", "--frames", "24", "--width", "160", "--height", "120")
+    result = run("synth", str(out), "--scene", "room", "--frames", "48", "--stride", "2", "--width", "160",
+                 "--height", "120")
     assert result.exit_code == 0, result.output
     return out
 
 
 def test_synth_writes_a_tum_folder_that_info_describes_as_text(clip):
     assert len(list((clip / "rgb").iterdir())) == len(list((clip / "depth").iterdir())) == 24
-    assert len(read_tum(clip / "groundtruth.txt")) == 24
+    truth = read_tum(clip / "groundtruth.txt")
+    assert len(truth) == 24
+    assert np.diff(truth.timestamps) == pytest.approx(np.full(23, 2 / 30), abs=1e-4)   # every 2nd frame at 30 Hz
     result = run("info", str(clip))
     assert result.exit_code == 0, result.output
     lines = dict(line.split(None, 1) for line in result.output.splitlines() if line and not line.startswith(" "))
