@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
 
+from slam.compare import format_cell, markdown_table, parse_modes
 from slam.config import SlamConfig, dump_config
 from slam.errors import SlamError
 from slam.io.atomic import atomic_write_text
@@ -176,9 +177,8 @@ def _run(task: BatchTask) -> dict:
     if not dataset_dir.exists():
         raise SlamError(f"dataset folder {dataset_dir} does not exist on {socket.gethostname()} (on a cluster every "
                         f"node must see the same paths, e.g. on a shared file system)")
-    batch_dir = out_dir.parent if task.seed is None else out_dir.parents[2]
-    if not batch_dir.is_dir():
-        raise SlamError(f"the batch output folder {batch_dir} does not exist on {socket.gethostname()} (on a cluster "
+    if not out_dir.is_dir():  # the driver made it before submitting: missing means another file system
+        raise SlamError(f"the task's output folder {out_dir} does not exist on {socket.gethostname()} (on a cluster "
                         f"-o must be a folder every node sees, e.g. on a shared file system)")
     dataset = open_dataset(dataset_dir, task.config.dataset)
     if task.seed is None:
@@ -268,10 +268,6 @@ def _modes_of(summary: dict) -> list[str]:
     return modes
 
 
-def _cell(value, digits: int = 4) -> str:
-    return "–" if value is None else f"{value:.{digits}f}"
-
-
 def table_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the table across datasets: status, each mode's ATE, error."""
     modes = _modes_of(summary)
@@ -289,12 +285,12 @@ def table_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     for name, entry in summary["datasets"].items():
         figures = entry.get("modes") or {}
         row = [name, entry["status"] + (" (reused)" if entry["status"] == "done" and entry.get("reused") else "")]
-        row += [_cell(figures.get(m, {}).get("ate_rmse")) for m in modes]
+        row += [format_cell(figures.get(m, {}).get("ate_rmse")) for m in modes]
         row += [f"{figures[m].get('verified_true')}/{figures[m].get('verified_false')}" if m in figures else "–"
                 for m in modes if m != "none"]
         if experiment:
             noisy = entry.get("noisy_odometry", {"ape_mean": {}, "seeds": 0})
-            row += [_cell(noisy["ape_mean"].get(m)) for m in noisy_modes] + [str(noisy["seeds"])]
+            row += [format_cell(noisy["ape_mean"].get(m)) for m in noisy_modes] + [str(noisy["seeds"])]
         row += [f"{entry['seconds']:.1f}", _short(entry.get("error") or "").replace("|", "/")]
         rows.append(row)
     ratios = summary["mean_ate_ratio_to_none"]
@@ -306,10 +302,7 @@ def table_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def format_table(summary: dict) -> str:
-    header, rows = table_rows(summary)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+    return markdown_table(*table_rows(summary))
 
 
 def write_summary(out_dir: Path, summary: dict, meta: dict) -> dict[str, Path]:
@@ -366,8 +359,6 @@ def run_batch(datasets: list[Path], out_dir: Path, config: SlamConfig, modes: li
     ``serial``, the tasks run one after another in this process. Ctrl-C cancels what runs and
     keeps what finished (KeyboardInterrupt propagates after the summary is written).
     """
-    from slam.compare import parse_modes
-
     modes = parse_modes(",".join(modes))
     if cpus_per_task <= 0:
         raise SlamError("--cpus-per-task must be positive")
@@ -389,8 +380,13 @@ def run_batch(datasets: list[Path], out_dir: Path, config: SlamConfig, modes: li
     todo = [t for t in tasks if t.key not in results]
     log.info("batch: %d datasets, %d tasks (%d complete from an earlier run) -> %s, backend %s",
              len({t.name for t in tasks}), len(tasks), len(tasks) - len(todo), out_dir, backend)
-    files = write_summary(out_dir, summarise(tasks, results), meta)
+    write_summary(out_dir, summarise(tasks, results), meta)
     bar = _progress(len(tasks), len(tasks) - len(todo), progress)
+
+    def started(running: list[str]) -> None:
+        write_summary(out_dir, summarise(tasks, results, running), meta)
+        if bar is not None:
+            bar.set_postfix_str(_running_text(running))
 
     def finished(result: dict, running: list[str]) -> None:
         results[result["key"]] = result
@@ -398,20 +394,18 @@ def run_batch(datasets: list[Path], out_dir: Path, config: SlamConfig, modes: li
             log.error("%s failed: %s", result["key"], _short(result["error"]))
         else:
             log.info("%s done in %.1f s", result["key"], result["seconds"])
-        files.update(write_summary(out_dir, summarise(tasks, results, running), meta))
         if bar is not None:
             bar.update(1)
-            bar.set_postfix_str(_running_text(running))
+        started(running)
 
     try:
         if ray is None:
             if not serial and todo:
                 log.warning("Ray is not installed: the %d tasks run one after another in this process; %s",
                             len(todo), RAY_HINT)
-            _run_serial(todo, finished, lambda running: _show_running(bar, running, out_dir, tasks, results, meta))
+            _run_serial(todo, finished, started)
         else:
-            _run_ray(ray, todo, finished, address, cpus_per_task, cpus, out_dir,
-                     lambda running: _show_running(bar, running, out_dir, tasks, results, meta))
+            _run_ray(ray, todo, finished, address, cpus_per_task, cpus, out_dir, started)
     except KeyboardInterrupt:
         summary = summarise(tasks, results)
         for entry in summary["datasets"].values():
@@ -427,14 +421,8 @@ def run_batch(datasets: list[Path], out_dir: Path, config: SlamConfig, modes: li
         logging.getLogger("slam").removeHandler(handler)
         handler.close()
     summary = summarise(tasks, results)
-    files.update(write_summary(out_dir, summary, meta))
+    files = write_summary(out_dir, summary, meta)
     return BatchResult(out_dir, summary, format_table(summary), files)
-
-
-def _show_running(bar, running: list[str], out_dir: Path, tasks, results, meta) -> None:
-    write_summary(out_dir, summarise(tasks, results, running), meta)
-    if bar is not None:
-        bar.set_postfix_str(_running_text(running))
 
 
 def _running_text(running: list[str]) -> str:

@@ -211,7 +211,8 @@ def _edge_is_true(result: RunResult, edge) -> bool:
     return pair in result.edge_errors and pair not in result.false_loops
 
 
-def _fmt(value, digits: int = 4) -> str:
+def format_cell(value, digits: int = 4) -> str:
+    """A table cell: "–" for None, floats to ``digits`` decimals, anything else as text."""
     if value is None:
         return "–"
     if isinstance(value, float):
@@ -233,16 +234,20 @@ def table_cells(rows: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
     """Header and text cells of the comparison table, one row per mode (shared by the Markdown
     table and report.html)."""
     header = ["mode"] + [name for name, _, _ in COLUMNS]
-    body = [[mode] + [_fmt(row.get(key), digits) for _, key, digits in COLUMNS] for mode, row in rows.items()]
+    body = [[mode] + [format_cell(row.get(key), digits) for _, key, digits in COLUMNS] for mode, row in rows.items()]
     return header, body
+
+
+def markdown_table(header: list[str], body: list[list[str]]) -> str:
+    """A Markdown table of text cells (the comparison's and the batch's)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in body]
+    return "\n".join(lines) + "\n"
 
 
 def format_comparison(rows: dict[str, dict]) -> str:
     """The comparison as a Markdown table, one row per mode."""
-    header, body = table_cells(rows)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cells) + " |" for cells in body]
-    return "\n".join(lines) + "\n"
+    return markdown_table(*table_cells(rows))
 
 
 def _limits(config: SlamConfig) -> str:
