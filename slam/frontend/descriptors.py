@@ -32,7 +32,7 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import InitVar, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -289,7 +289,7 @@ class KeyframeDescriptors:
     config_key: hash identifying config + keyframes (the cache key);
     keyframe_ids: (K,) int64 ids of the keyframes described;
     pca: the whitening applied to the global descriptors, None if ``pca_dim`` is None;
-    bow_config: when ``bow`` / ``words`` are not given, the settings they are fitted with on first
+    bag: (bow, words) once fitted; bow_config: when ``bag`` is not given, the settings they are fitted with on first
     use (the same seeded fit as at description time, so the same words): only the bag-of-words
     detector and the ``bow`` method need them, and a 1000-word vocabulary costs seconds a run.
     """
@@ -302,18 +302,12 @@ class KeyframeDescriptors:
     config_key: str
     keyframe_ids: Optional[np.ndarray] = None
     pca: Optional[PcaWhitening] = None
-    words_given: InitVar[Optional[list[np.ndarray]]] = None
-    bow_given: InitVar[Optional[BowVocabulary]] = None
+    bag: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, repr=False)
     bow_config: Optional[DescriptorConfig] = field(default=None, repr=False)
-    _bow: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, init=False, repr=False)
 
-    def __post_init__(self, words_given, bow_given) -> None:
-        if (words_given is None) != (bow_given is None):
-            raise ValueError("give both words and bow, or neither")
-        if bow_given is not None:
-            self._bow = (bow_given, words_given)
-        elif self.bow_config is None:
-            raise ValueError("without bow and words, bow_config says how to fit them")
+    def __post_init__(self) -> None:
+        if self.bag is None and self.bow_config is None:
+            raise ValueError("without a bag (BoW vocabulary, words), bow_config says how to fit it")
 
     def __len__(self) -> int:
         return len(self.global_descriptors)
@@ -329,12 +323,12 @@ class KeyframeDescriptors:
     @property
     def has_bow(self) -> bool:
         """Whether the BoW vocabulary and words exist yet (else the first use fits them)."""
-        return self._bow is not None
+        return self.bag is not None
 
     def _bag(self) -> tuple[BowVocabulary, list[np.ndarray]]:
-        if self._bow is None:
-            self._bow = _bag_of_words(self.local_descriptors, self.bow_config)
-        return self._bow
+        if self.bag is None:
+            self.bag = _bag_of_words(self.local_descriptors, self.bow_config)
+        return self.bag
 
 
 # -- global descriptors by name -------------------------------------------------------------------
@@ -427,8 +421,7 @@ def describe_keyframes(
         config_key=key,
         keyframe_ids=np.array([kf.id for kf in keyframes], dtype=np.int64),
         pca=pca,
-        words_given=None if bag is None else bag[1],
-        bow_given=None if bag is None else bag[0],
+        bag=bag,
         bow_config=config,
     )
     log.info("described %d keyframes (%s, D=%d) in %.1f s", len(keyframes), config.method,
@@ -700,7 +693,6 @@ def _load_descriptors(path: Path, key: str, config: DescriptorConfig) -> Optiona
                 return None
             offsets = data["offsets"]
             flags = data["vlad_flags"]
-            bag = "bow_centres" in data.files
             pca = None
             if "pca_mean" in data.files:
                 pca = PcaWhitening(data["pca_mean"], data["pca_components"], data["pca_scale"])
@@ -713,8 +705,8 @@ def _load_descriptors(path: Path, key: str, config: DescriptorConfig) -> Optiona
                 config_key=key,
                 keyframe_ids=data["keyframe_ids"],
                 pca=pca,
-                words_given=_split(data["words"], offsets) if bag else None,
-                bow_given=BowVocabulary(data["bow_centres"], data["bow_idf"]) if bag else None,
+                bag=(BowVocabulary(data["bow_centres"], data["bow_idf"]), _split(data["words"], offsets))
+                if "bow_centres" in data.files else None,
                 bow_config=config,
             )
     except (OSError, KeyError, ValueError) as exc:
