@@ -118,11 +118,14 @@ def _rank_in_cell(uv: np.ndarray, shape: tuple, cells: int = 8) -> np.ndarray:
     h, w = shape[:2]
     cell = (np.minimum((uv[:, 1] * cells / h).astype(int), cells - 1) * cells
             + np.minimum((uv[:, 0] * cells / w).astype(int), cells - 1))
-    rank = np.zeros(len(uv), int)
-    seen: dict[int, int] = {}
-    for k, c in enumerate(cell.tolist()):
-        rank[k] = seen.get(c, 0)
-        seen[c] = rank[k] + 1
+    # A stable sort by cell keeps the strength order inside each cell; a keypoint's rank is its
+    # place after the first of its cell.
+    by_cell = np.argsort(cell, kind="stable")
+    sorted_cells = cell[by_cell]
+    first_of_cell = np.flatnonzero(np.r_[True, sorted_cells[1:] != sorted_cells[:-1]])
+    group_start = np.repeat(first_of_cell, np.diff(np.r_[first_of_cell, len(cell)]))
+    rank = np.empty(len(uv), int)
+    rank[by_cell] = np.arange(len(uv)) - group_start
     return rank
 
 
