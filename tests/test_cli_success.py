@@ -123,8 +123,12 @@ def test_loops_on_tracked_poses(clip, tmp_path):
     result = run("loops", str(clip), "-o", str(out), "--poses", "tracked", "--modes", "retrieval",
                  *_sets([*SMALL, "loops.retrieval.temporal_window_s=0.2"]), "--no-progress")
     assert result.exit_code == 0, result.output
-    assert "retrieval" in result.output
-    assert any(out.iterdir())
+    assert "| retrieval |" in result.output
+    saved = json.loads((out / "loop_eval.json").read_text())
+    assert saved["_run"]["poses"] == "tracked"                    # not the ground-truth keyframes
+    assert saved["_run"]["keyframes"] >= 3 and "retrieval" in saved
+    assert saved["_run"]["ground_truth"]["keyframes_with_gt"] == saved["_run"]["keyframes"]
+    assert "| retrieval |" in (out / "loops.md").read_text()
 
 
 def test_experiment_options_reach_the_config_and_the_table(clip, tmp_path):
