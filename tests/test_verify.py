@@ -7,7 +7,7 @@ import pytest
 
 from slam.config import VerifyConfig
 from slam.frontend.tracking import rotation_angle_deg
-from slam.frontend.verify import Verifier, match_descriptors
+from slam.frontend.verify import Verifier, column_argmin, match_descriptors
 from slam.synth import Renderer, build_scene, camera_intrinsics
 from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
 
@@ -101,6 +101,16 @@ def test_mutual_ratio_matching():
     pairs = match_descriptors(a, b, 0.8)
     assert set(map(tuple, pairs)) == {(k, k) for k in range(30)}
     assert len(match_descriptors(a[:1], b, 0.8)) == 0
+
+
+def test_column_argmin_is_numpys_argmin_down_the_columns_ties_included():
+    rng = np.random.default_rng(1)
+    for shape in [(1, 5), (7, 1), (40, 60), (300, 200)]:
+        d = rng.integers(0, 4, size=shape).astype(np.float32)  # few values: many ties in a column
+        assert np.array_equal(column_argmin(d), np.argmin(d, axis=0)), shape
+    d = rng.random((50, 80), dtype=np.float32)
+    d[:, 3] = np.inf   # a column with no finite distance still gives its first row
+    assert np.array_equal(column_argmin(d), np.argmin(d, axis=0))
 
 
 def test_a_pair_is_verified_once_and_charged_as_if_alone(keyframes):

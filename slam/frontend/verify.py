@@ -334,7 +334,7 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
     r2 = ratio * ratio
 
     def good(d: np.ndarray, axis: int) -> np.ndarray:  # best index along axis if its ratio test passes, else -1
-        best = np.argmin(d, axis=axis)
+        best = np.argmin(d, axis=1) if axis == 1 else column_argmin(d)
         index = (np.arange(len(best)), best) if axis == 1 else (best, np.arange(len(best)))
         first = d[index].copy()
         d[index] = np.inf
@@ -346,6 +346,17 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
     rows = np.flatnonzero(ab >= 0)
     mutual = ba[ab[rows]] == rows
     return np.stack([rows[mutual], ab[rows[mutual]]], axis=1).astype(int).reshape(-1, 2)
+
+
+def column_argmin(d: np.ndarray) -> np.ndarray:
+    """``np.argmin(d, axis=0)`` (the first row of each column's minimum) for a C-ordered matrix,
+    from a row-wise minimum and the rows that reach it: numpy's argmin down the columns walks the
+    matrix with a stride and is 10-30x slower on the (3000, 3000) ASIFT distance matrices."""
+    mins = d.min(axis=0)
+    rows, cols = np.nonzero(d == mins)
+    best = np.full(d.shape[1], d.shape[0], dtype=np.intp)
+    np.minimum.at(best, cols, rows)
+    return best
 
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, keyframe: Keyframe,
