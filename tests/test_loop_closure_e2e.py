@@ -3,7 +3,10 @@ rendered walks with real revisits. Its own module so that pytest-xdist (``--dist
 runs these two longest tests beside test_pipeline.py, not after it.
 
 Tracking runs at a 2 cm model voxel here (half the tracking time of the default 1 cm): more
-drift for the loops to remove, and loop closure is what these tests are about.
+drift for the loops to remove, and loop closure is what these tests are about. The walks are
+rendered at 2.5-3.3 frames a second (every 9th or 12th frame of 30 Hz), so that nearly every
+frame is a keyframe and a 30 s walk is 75-93 keyframes: the tracker still follows them (its
+ATE is checked against the loops' below), and the tests take 15-25 s instead of 40-50 s.
 """
 
 from __future__ import annotations
@@ -26,12 +29,12 @@ COARSE_TRACKING = "tracking.voxel_size=0.02"
 
 @pytest.fixture(scope="module")
 def room_walk_unregistered(tmp_path_factory) -> Path:
-    """The whole room walk (28 s: once around the room, back to the start) at 10 Hz, seen by a
+    """The whole room walk (28 s: once around the room, back to the start) at 3.3 Hz, seen by a
     Kinect-like sensor whose colour and depth cameras are not registered (2.5 cm apart, depth
     15 ms late, a depth bias growing with range): the defects that make real loop edges less
     accurate than rendered ones."""
     out = tmp_path_factory.mktemp("synth_walk") / "room"
-    render_dataset(out, scene="room", seed=0, width=320, height=240, stride=3, sensor="kinect-unregistered",
+    render_dataset(out, scene="room", seed=0, width=320, height=240, stride=9, sensor="kinect-unregistered",
                    progress=False)
     return out
 
@@ -66,10 +69,10 @@ def test_default_loop_closure_on_unregistered_sensor_data(room_walk_unregistered
 
 @pytest.fixture(scope="module")
 def corridor_out_and_back(tmp_path_factory) -> Path:
-    """30 s of the rendered office walk at 5 Hz (150 frames, 320x240): along the corridor into
+    """30 s of the rendered office walk at 2.5 Hz (75 frames, 320x240): along the corridor into
     the lobby and back, so the corridor is seen again from the opposite direction (~170 deg)."""
     out = tmp_path_factory.mktemp("synth") / "corridor"
-    render_dataset(out, scene="office", seed=0, width=320, height=240, first=270, n_frames=1170, stride=6,
+    render_dataset(out, scene="office", seed=0, width=320, height=240, first=270, n_frames=1170, stride=12,
                    progress=False)
     return out
 
@@ -80,7 +83,7 @@ def test_hierarchical_closes_opposite_direction_loops_end_to_end(corridor_out_an
     # the test verifies the same ones on any machine.
     result = _run(corridor_out_and_back, tmp_path / "run", "loops.mode=hierarchical", "verify.budget_s=0",
                   "verify.max_candidates=30", COARSE_TRACKING)
-    metrics = _check_outputs(result, 150)
+    metrics = _check_outputs(result, 75)
     loops = metrics["loops"]
     assert loops["mode"] == "hierarchical" and loops["candidates"] > 30 and loops["tried"] == 30
     kept = [e for e in result.loop_edges if (e.i, e.j) in result.kept_loops]
