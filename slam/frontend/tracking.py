@@ -42,6 +42,7 @@ import open3d as o3d
 import open3d.core as o3c
 from slam.config import TrackingConfig
 from slam.io.prefetch import prefetched
+from slam.threads import open3d_all_threads
 from slam.types import Frame, Intrinsics, Keyframe
 
 log = logging.getLogger(__name__)
@@ -306,12 +307,13 @@ class Tracker:
         blocks = self._grid.compute_unique_block_coordinates(
             depth, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
         )
-        if cfg.method == "hybrid":
-            self._grid.integrate(blocks, depth, colour, self._K, extrinsic, 1000.0, cfg.depth_max,
-                                 cfg.trunc_voxel_multiplier)
-        else:
-            self._grid.integrate(blocks, depth, self._K, extrinsic, 1000.0, cfg.depth_max,
-                                 cfg.trunc_voxel_multiplier)
+        with open3d_all_threads():  # the same voxels on any thread count (slam.threads)
+            if cfg.method == "hybrid":
+                self._grid.integrate(blocks, depth, colour, self._K, extrinsic, 1000.0, cfg.depth_max,
+                                     cfg.trunc_voxel_multiplier)
+            else:
+                self._grid.integrate(blocks, depth, self._K, extrinsic, 1000.0, cfg.depth_max,
+                                     cfg.trunc_voxel_multiplier)
         return blocks
 
     def _renew_reference(self, pose: np.ndarray) -> None:

@@ -1,0 +1,34 @@
+"""Open3D's thread count around the calls whose result does not depend on it.
+
+A deterministic run (``deterministic: true``, the default) holds Open3D to one thread, because
+its parallel reductions (odometry's normal equations) and its ray casting give slightly
+different results on two threads. TSDF integration is not among them: every voxel is written
+by one thread from the same inputs, so its voxels are the same on any thread count (checked
+bit for bit on 1 and 2 threads, tests/test_threads.py), and the tracker's model integration
+uses every core. Only the order of the blocks in the hash map's buffer varies; ray casting
+reads voxels by key and does not see it, but a mesh extracted from such a grid lists the same
+vertices in another order, so the final map (mesh.ply, byte for byte repeatable) keeps one
+thread, which there costs nothing measurable (tum_fr1_rpy fusion 9.7 s on one thread, 10.9 s
+with integration on two, in turn).
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator
+
+import open3d as o3d
+
+
+@contextmanager
+def open3d_all_threads() -> Iterator[None]:
+    """Lift a one-thread Open3D limit for the duration (restored afterwards, also on error);
+    any other limit, or none, is left as it is."""
+    limited = o3d.utility.get_max_threads() == 1
+    if limited:
+        o3d.utility.set_max_threads(0)
+    try:
+        yield
+    finally:
+        if limited:
+            o3d.utility.set_max_threads(1)
