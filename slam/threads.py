@@ -5,11 +5,10 @@ its parallel reductions (odometry's normal equations) and its ray casting give s
 different results on two threads. TSDF integration is not among them: every voxel is written
 by one thread from the same inputs, so its voxels are the same on any thread count (checked
 bit for bit on 1 and 2 threads, tests/test_threads.py), and the tracker's model integration
-uses every core. Only the order of the blocks in the hash map's buffer varies; ray casting
-reads voxels by key and does not see it, but a mesh extracted from such a grid lists the same
-vertices in another order, so the final map (mesh.ply, byte for byte repeatable) keeps one
-thread, which there costs nothing measurable (tum_fr1_rpy fusion 9.7 s on one thread, 10.9 s
-with integration on two, in turn).
+uses every core, as the final fusion (slam.pipeline) does. Only the order of the blocks in the
+hash map's buffer varies with the thread count; ray casting reads voxels by key and does not
+see it (the tracked trajectories stay byte for byte those of one thread), while a mesh
+extracted from such a grid lists the same vertices in another order.
 """
 
 from __future__ import annotations
