@@ -1,6 +1,8 @@
 """write_dataset: every layout's files, names, dtypes, depth units and text files, parsed back."""
 
 import json
+import os
+import stat
 
 import cv2
 import numpy as np
@@ -192,3 +194,18 @@ def test_depth_to_uint16_units():
     depth = np.array([[0.0, 1.0, np.nan, -1.0, 13.2, 0.00001]], np.float32)
     assert depth_to_uint16(depth, 5000.0).tolist() == [[0, 5000, 0, 0, 0, 0]]
     assert depth_to_uint16(depth, 1000.0, invalid=65535).tolist() == [[65535, 1000, 65535, 65535, 13200, 65535]]
+
+
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+def test_every_written_file_follows_the_umask(tmp_path, layout):
+    """Text files were once written through mkstemp alone and left at 0600 (a rendered folder
+    another user or a container could not read), while the images got the umask's 0644."""
+    old = os.umask(0o022)
+    try:
+        out = write_dataset(tmp_path / layout, _frames(), K, _poses(), layout=layout)
+    finally:
+        os.umask(old)
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert any(p.suffix in (".txt", ".json", ".log", ".freiburg") for p in files), files
+    modes = {p.relative_to(out).as_posix(): oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
+    assert set(modes.values()) == {oct(0o644)}, modes

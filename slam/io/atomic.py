@@ -56,7 +56,7 @@ def _umask() -> int:
 def atomic_write_text(target: Path | str, text: str) -> Path:
     """Write ``text`` to ``target`` atomically; returns the target path."""
     with atomic_path(target) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
     return Path(target)
 
 

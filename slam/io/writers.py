@@ -21,7 +21,8 @@ Layouts (``N`` frames; ``ts`` the frame timestamp with 6 decimals; poses are ``T
 
 ``intrinsics.json`` / ``camera_intrinsic.json`` are :meth:`Intrinsics.to_open3d_json`. Images are
 written with ``cv2.imwrite`` (colour converted RGB -> BGR) on a small thread pool; text files are
-written atomically (temporary file in the same folder, then ``os.replace``). Depth that cannot
+written atomically (:func:`slam.io.atomic.atomic_write_text`: a temporary file in the same
+folder, then ``os.replace``, with the permissions the umask gives). Depth that cannot
 be stored (0, negative, NaN, too far for uint16) becomes the layout's invalid value.
 """
 
@@ -29,8 +30,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -42,6 +41,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from slam.errors import SlamError
+from slam.io.atomic import atomic_write_text
 from slam.types import Frame, Intrinsics
 
 log = logging.getLogger(__name__)
@@ -62,19 +62,6 @@ _LAYOUT_GLOBS = {
     "seven_scenes": ("frame-*.color.png", "frame-*.depth.png", "frame-*.pose.txt", "intrinsics.json"),
     "generic": ("color/*.png", "depth/*.png", "intrinsics.json"),
 }
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def depth_to_uint16(depth: np.ndarray, units_per_metre: float, invalid: int = 0) -> np.ndarray:
@@ -217,7 +204,7 @@ class _Layout:
 
     def intrinsics_json(self, filename: str = "intrinsics.json", **extra) -> None:
         data = {**self.intrinsics.to_open3d_json(), **extra}
-        write_text_atomic(self.root / filename, json.dumps(data, indent=2) + "\n")
+        atomic_write_text(self.root / filename, json.dumps(data, indent=2) + "\n")
 
 
 class _Tum(_Layout):
@@ -248,13 +235,13 @@ class _Tum(_Layout):
 
     def finish(self, stamps: np.ndarray, poses: Optional[np.ndarray]) -> None:
         source = "# file: 'slam-app synthetic'\n"
-        write_text_atomic(self.root / "rgb.txt", "# color images\n" + source + "# timestamp filename\n"
+        atomic_write_text(self.root / "rgb.txt", "# color images\n" + source + "# timestamp filename\n"
                           + "".join(self._rgb))
-        write_text_atomic(self.root / "depth.txt", "# depth maps\n" + source + "# timestamp filename\n"
+        atomic_write_text(self.root / "depth.txt", "# depth maps\n" + source + "# timestamp filename\n"
                           + "".join(self._depth))
         if poses is not None:
             lines = [f"{ts:.6f} " + " ".join(_num(v) for v in pose_to_tum(p)) + "\n" for ts, p in zip(stamps, poses)]
-            write_text_atomic(self.root / "groundtruth.txt", "# ground truth trajectory\n" + source
+            atomic_write_text(self.root / "groundtruth.txt", "# ground truth trajectory\n" + source
                               + "# timestamp tx ty tz qx qy qz qw\n" + "".join(lines))
         self.intrinsics_json()
 
@@ -272,11 +259,11 @@ class _IclNuim(_Layout):
         sink.put(self.root / f"depth/{n}.png", depth_to_uint16(frame.depth, 5000.0), _PNG)
 
     def finish(self, stamps: np.ndarray, poses: Optional[np.ndarray]) -> None:
-        write_text_atomic(self.root / "associations.txt",
+        atomic_write_text(self.root / "associations.txt",
                           "".join(f"{n} depth/{n}.png {n} rgb/{n}.png\n" for n in range(len(stamps))))
         if poses is not None:
             lines = [f"{n} " + " ".join(_num(v) for v in pose_to_tum(p)) + "\n" for n, p in enumerate(poses)]
-            write_text_atomic(self.root / f"{self.name}.gt.freiburg", "".join(lines))
+            atomic_write_text(self.root / f"{self.name}.gt.freiburg", "".join(lines))
         self.intrinsics_json()
 
 
@@ -298,7 +285,7 @@ class _Redwood(_Layout):
             # Open3D's write_pinhole_camera_trajectory and the Redwood spec: "i i i+1" (the third
             # number is the 1-based frame number), then T_world_cam row by row.
             text = "".join(f"{i} {i} {i + 1}\n" + _matrix_lines(p) for i, p in enumerate(poses))
-            write_text_atomic(self.root / "trajectory.log", text)
+            atomic_write_text(self.root / "trajectory.log", text)
 
 
 class _SevenScenes(_Layout):
@@ -315,7 +302,7 @@ class _SevenScenes(_Layout):
     def finish(self, stamps: np.ndarray, poses: Optional[np.ndarray]) -> None:
         if poses is not None:
             for n, p in enumerate(poses):
-                write_text_atomic(self.root / f"frame-{n:06d}.pose.txt", _matrix_lines(p))
+                atomic_write_text(self.root / f"frame-{n:06d}.pose.txt", _matrix_lines(p))
         self.intrinsics_json()
 
 

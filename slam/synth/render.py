@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from slam.io.writers import write_dataset, write_text_atomic
+from slam.io.atomic import atomic_write_text
+from slam.io.writers import write_dataset
 from slam.synth.noise import KinectNoise, NoiseBank, colour_noise
 from slam.synth.scenes import Scene, build_scene
 from slam.synth.sensor import DepthRegistration, SensorModel, get_sensor
@@ -371,7 +372,7 @@ def render_dataset(
         "world_frame": "metres, z up, floor at z=0; poses T_world_cam, camera x right, y down, z forward",
         "sensor": model.to_json(intrinsics),
     }
-    write_text_atomic(out_dir / "synth.json", json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(out_dir / "synth.json", json.dumps(meta, indent=2) + "\n")
     log.info("rendered %d frames of %r (sensor %s) at %dx%d in %.1f s (%.1f frames/s, scene built in %.1f s)",
              len(trajectory), scene, model.name, width, height, seconds, fps, build_seconds)
     return SynthResult(out_dir, scene, int(seed), layout, len(trajectory), intrinsics, seconds, fps, build_seconds,
