@@ -111,7 +111,7 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         rows: dict[str, dict] = {}
         runs: dict[str, RunResult] = {}
         metrics: dict[str, LoopMetrics] = {}
-        for mode in modes:
+        for k, mode in enumerate(modes):
             mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
             mode_dir = out_dir / mode
             mode_dir.mkdir(parents=True, exist_ok=True)
@@ -119,7 +119,8 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
             log.info("mode %s", mode)
             timings = dict(shared) if mode != "none" else {"tracking": shared["tracking"]}
             result = close_loops_and_map(dataset, tracking, descriptors if mode != "none" else None, verifier,
-                                         mode_config, mode_dir, progress, timings, mesh=mesh)
+                                         mode_config, mode_dir, progress, timings, mesh=mesh,
+                                         last_mode=k == len(modes) - 1)
             runs[mode] = result
             if gt is not None and mode != "none":
                 metrics[mode] = evaluate_candidates(result.candidates, gt, config.loop_eval)

@@ -493,7 +493,7 @@ class DescriptorConfig(_Closed):
         description="PCA-whiten the global descriptors to this many dims, fitted on the run's "
                     "keyframes (at most keyframes - 1); none = off",
     )
-    seed: int = Field(0, description="seeds the vocabulary sampling and k-means")
+    seed: int = Field(0, description="seeds the vocabulary sampling and k-means (and torch, for cnn-gem)")
     cnn_backbone: Literal["mobilenet_v2", "resnet50", "resnet101"] = Field(
         "mobilenet_v2", description="cnn-gem: backbone, in torchvision's state-dict layout"
     )

@@ -63,19 +63,20 @@ class RunResult:
 
 
 def seed_everything(seed: int) -> None:
-    """One seed for numpy, OpenCV (RANSAC), Open3D and torch (if installed)."""
+    """One seed for numpy, OpenCV (RANSAC), Open3D and torch if it is loaded. torch is not
+    imported for this: only the CNN descriptor uses it, and it seeds torch itself when it loads
+    (slam.frontend.descriptors); importing it here cost every run ~170 MB of memory and ~2 s."""
+    import sys
+
     import cv2
     import open3d as o3d
 
     np.random.seed(seed)
     cv2.setRNGSeed(seed)
     o3d.utility.random.seed(seed)
-    try:
-        import torch
-
+    torch = sys.modules.get("torch")
+    if torch is not None:
         torch.manual_seed(seed)
-    except ImportError:  # torch is only needed by the CNN descriptor
-        pass
 
 
 def prepare(config: SlamConfig) -> None:
@@ -107,7 +108,8 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         if config.loops.mode != "none":
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings)
         verifier = new_verifier(tracking.keyframes, config, descriptors)
-        result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings)
+        result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings,
+                                     last_mode=True)
         result.files = {**files, **result.files}
         return result
     finally:
@@ -116,16 +118,21 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
 
 
 def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descriptors, verifier, config: SlamConfig,
-                        out_dir: Path, progress: bool, timings: dict, mesh: bool = True) -> RunResult:
+                        out_dir: Path, progress: bool, timings: dict, mesh: bool = True,
+                        last_mode: bool = False) -> RunResult:
     """Everything after tracking, for one loop mode: detect (on ``descriptors``), verify (with
     ``verifier``, whose caches may be shared between modes), optimise, write the run folder,
     fuse the mesh (unless ``mesh`` is False) and the metrics. ``timings`` holds the stages
-    already done (tracking, description) and receives this call's."""
+    already done (tracking, description) and receives this call's. ``last_mode``: no later
+    call verifies with ``verifier``, so its caches are released before fusion (which needs the
+    memory: the peak of a long run is the fusion grid's mesh extraction)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = dict(timings)
     files: dict[str, Path] = {}
     loops, loop_report = find_loops(tracking.keyframes, descriptors, verifier, config, progress, timings)
+    if last_mode:
+        verifier.release()
     errors = _edge_errors(loops, tracking, dataset)
     odometry = odometry_edges(tracking, config.pose_graph)
     graph_result = _optimise(tracking, odometry, loops, config, timings)

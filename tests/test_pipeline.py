@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import shutil
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -94,6 +96,18 @@ def test_synthetic_room_end_to_end(room, tmp_path):
     assert metrics["versions"]["open3d"] == o3d.__version__
     assert "Keyframe" not in (tmp_path / "run" / "run.log").read_text()  # a log, not a dump
     assert "tracked 45 frames" in (tmp_path / "run" / "run.log").read_text()
+
+
+def test_a_run_without_the_cnn_descriptor_does_not_load_torch():
+    """torch (~170 MB resident, ~2 s to import) is the CNN descriptor's alone: seeding a run
+    once imported it for every run, which put the 1000-frame office over its 1.5 GB."""
+    code = ("import sys; from slam.config import load_config; from slam.pipeline import prepare; "
+            "import slam.cli, slam.compare, slam.batch, slam.frontend.descriptors, slam.frontend.verify, "
+            "slam.frontend.tracking, slam.frontend.loops; prepare(load_config(None)); "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
 
 
 def test_same_config_same_trajectory(room, tmp_path):

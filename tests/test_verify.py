@@ -128,6 +128,23 @@ def test_a_pair_is_verified_once_and_charged_as_if_alone(keyframes):
         expected + verifier.pair_seconds[(0, 3)] + verifier.feature_seconds[3])
 
 
+def test_release_drops_the_caches_but_keeps_the_outcomes(keyframes):
+    verifier = Verifier(keyframes, VerifyConfig())
+    first = verifier.verify(LoopCandidate(0, 1, 0.9))
+    assert verifier._features and verifier._images
+    cost = verifier.cost([(0, 1)])
+    verifier.release()
+    assert not verifier._features and not verifier._images
+    again = verifier.verify(LoopCandidate(0, 1, 0.5))   # answered from the outcome, charged the same
+    assert isinstance(again, LoopEdge) and np.array_equal(again.T_ij, first.T_ij)
+    assert verifier.cost([(0, 1)]) == cost and not verifier._features
+    fresh = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 3, 0.5))
+    after = verifier.verify(LoopCandidate(0, 3, 0.5))   # a new pair still verifies, recomputing
+    assert type(after) is type(fresh)
+    if isinstance(fresh, LoopEdge):
+        assert np.allclose(after.T_ij, fresh.T_ij, atol=1e-9)
+
+
 def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes):
     # The verified edge is trusted no better than the floors or the gap between its coloured
     # and depth-only refinements; a gap beyond max_cross_check_* is a rejection, not an edge.

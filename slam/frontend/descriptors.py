@@ -356,9 +356,12 @@ def _bow_globals(d: _Described) -> np.ndarray:
 
 
 def _cnn_gem_globals(d: _Described) -> np.ndarray:
+    import torch
+
     from slam.frontend.cnn import GemDescriptor, load_backbone  # torch only when asked for
 
     cfg = d.config
+    torch.manual_seed(cfg.seed)  # the run does not import torch, so it is seeded here, on first use
     describe = GemDescriptor(load_backbone(cfg.cnn_backbone, cfg.cnn_weights), cfg.cnn_image_size, cfg.gem_p)
     with tqdm(total=len(d.keyframes), desc="cnn-gem", unit="kf", disable=not d.progress) as bar:
         return describe([kf.rgb for kf in d.keyframes], progress=bar.update)

@@ -122,6 +122,13 @@ class Verifier:
         return (sum(self.pair_seconds.get(tuple(p), 0.0) for p in pairs)
                 + sum(self.feature_seconds.get(k, 0.0) for k in touched))
 
+    def release(self) -> None:
+        """Drop the per-keyframe features and images (the ASIFT ones are ~1.5 MB a keyframe),
+        once no more pairs will be verified; the outcomes and the times stay, so verified pairs
+        are still answered and charged. A later new pair recomputes what it needs."""
+        self._features.clear()
+        self._images.clear()
+
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
         """The keyframe's first-stage features (``config.feature``), or with ``fallback`` its
