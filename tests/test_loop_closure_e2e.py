@@ -5,8 +5,9 @@ runs these two longest tests beside test_pipeline.py, not after it.
 Tracking runs at a 2 cm model voxel here (half the tracking time of the default 1 cm): more
 drift for the loops to remove, and loop closure is what these tests are about. The walks are
 rendered at 2.5-3.3 frames a second (every 9th or 12th frame of 30 Hz), so that nearly every
-frame is a keyframe and a 30 s walk is 75-93 keyframes: the tracker still follows them (its
-ATE is checked against the loops' below), and the tests take 15-25 s instead of 40-50 s.
+frame is a keyframe and a 30 s walk is 75-93 keyframes. The tracker still follows them
+(tracking-only ATE measured at 0.05 m on the room, 0.23 m on the corridor, as at 5-10 Hz; the
+tests assert that loop closure lowers it), and the tests take 24-28 s instead of 38-51 s.
 """
 
 from __future__ import annotations
