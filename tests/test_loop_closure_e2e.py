@@ -4,10 +4,10 @@ runs these two longest tests beside test_pipeline.py, not after it.
 
 Tracking runs at a 2 cm model voxel here (half the tracking time of the default 1 cm): more
 drift for the loops to remove, and loop closure is what these tests are about. The walks are
-rendered at 2.5-3.3 frames a second (every 9th or 12th frame of 30 Hz), so that nearly every
-frame is a keyframe and a 30 s walk is 75-93 keyframes. The tracker still follows them
-(tracking-only ATE measured at 0.05 m on the room, 0.23 m on the corridor; at 5 Hz 0.06 and 0.21 m; the
-tests assert that loop closure lowers it), and the tests take 24-28 s instead of 38-51 s.
+rendered at 2.5-3.3 frames a second (every 9th or 12th frame of 30 Hz): a 30 s walk is 75-93
+frames, nearly all keyframes. The tracker still follows them (tracking-only ATE measured at
+0.05 m on the room and 0.23 m on the corridor, against 0.06 and 0.21 m at 5 Hz; the tests
+assert that loop closure lowers it), and the tests take 24-28 s instead of 38-51 s.
 """
 
 from __future__ import annotations
