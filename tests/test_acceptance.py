@@ -14,6 +14,7 @@ from slam.backend.acceptance import (
     capped_covariance,
     compose,
     covariance_of,
+    inverse,
     information_of,
     log_se3_approx,
     step_covariance,
@@ -70,6 +71,31 @@ def test_inverse_chain_and_break():
     np.testing.assert_allclose(S_30, A @ S_03 @ A.T, atol=1e-15)
     broken = OdometryChain(steps[:2] + [(steps[2][0], covariance_of(np.zeros((6, 6))))] + steps[3:])
     assert broken.between(0, 4)[1].max() >= UNBOUNDED
+
+
+def test_prepared_pairs_are_the_composed_chain_and_read_only():
+    """The chain walks forward from the earlier keyframe and remembers what it found; the values
+    are compose()'s (its sum taken from the other end) to rounding, in either order, across a
+    break too, whether prepared in bulk or asked one by one."""
+    rng = np.random.default_rng(4)
+    steps = [(se3(rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.3), np.diag(rng.uniform(1e-6, 1e-3, 6)))
+             for _ in range(40)]
+    steps[25] = (steps[25][0], covariance_of(np.zeros((6, 6))))   # a tracking break
+    pairs = [(0, 39), (3, 17), (17, 3), (20, 30), (5, 5), (12, 13), (0, 26)]
+    prepared, asked = OdometryChain(steps), OdometryChain(steps)
+    prepared.prepare(pairs)
+    for i, j in pairs:
+        a, b = min(i, j), max(i, j)
+        T, S = compose(steps[a:b]) if a != b else (np.eye(4), np.zeros((6, 6)))
+        if i > j:
+            T, S = inverse(T, S)
+        for chain in (prepared, asked):
+            T_c, S_c = chain.between(i, j)
+            np.testing.assert_allclose(T_c, T, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(S_c, S, rtol=1e-9, atol=1e-13 * np.abs(S).max() + 1e-18)
+    T_known, _ = prepared.between(0, 39)
+    with pytest.raises(ValueError):
+        T_known[0, 0] = 2.0   # remembered values are shared: nobody may change them
 
 
 def test_capped_covariance_keeps_the_shape_and_caps_the_trust():

@@ -136,11 +136,17 @@ def inverse(T: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class OdometryChain:
     """The tracked keyframe chain as uncertain steps, for relative poses between any two keyframes.
 
-    steps[k] = (T_k,k+1, Sigma_k) for k = 0..K-2.
+    steps[k] = (T_k,k+1, Sigma_k) for k = 0..K-2. Relative poses are built by one pass along the
+    chain from the earlier keyframe, ``T_s,t+1 = T_s,t @ T_t`` and ``Sigma_s,t+1 = Ad(T_t^-1)
+    Sigma_s,t Ad(T_t^-1)^T + Sigma_t`` (the same sum as :func:`compose`), and remembered:
+    :meth:`prepare` fills them for many pairs with one pass per earlier keyframe, so the
+    pairwise test of n loops costs O(n K) steps instead of O(n^2 K).
     """
 
     def __init__(self, steps: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
         self.steps = list(steps)
+        self._known: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._inverse_adjoints: list[np.ndarray] | None = None
 
     def between(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """T_ij and its covariance from the odometry alone (i > j gives the inverse chain)."""
@@ -148,7 +154,37 @@ class OdometryChain:
             return np.eye(4), np.zeros((6, 6))
         if i > j:
             return inverse(*self.between(j, i))
-        return compose(self.steps[i:j])
+        known = self._known.get((i, j))
+        return known if known is not None else self._walk(i, {j})[j]
+
+    def prepare(self, pairs) -> None:
+        """Compute and remember ``between`` for every (i, j) of ``pairs`` (either order)."""
+        targets: dict[int, set[int]] = {}
+        for i, j in pairs:
+            a, b = (i, j) if i < j else (j, i)
+            if a != b and (a, b) not in self._known:
+                targets.setdefault(a, set()).add(b)
+        for start, ends in targets.items():
+            self._walk(start, ends)
+
+    def _walk(self, start: int, ends: set[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """(T, Sigma) from ``start`` to every keyframe of ``ends`` (all later), remembered."""
+        if self._inverse_adjoints is None:
+            self._inverse_adjoints = [adjoint(np.linalg.inv(T)) for T, _ in self.steps]
+        T, S = np.eye(4), np.zeros((6, 6))
+        found = {}
+        for k in range(start, max(ends)):
+            T_k, S_k = self.steps[k]
+            A = self._inverse_adjoints[k]
+            S = A @ S @ A.T + S_k
+            T = T @ T_k
+            if k + 1 in ends:
+                kept = (T.copy(), S.copy())
+                for array in kept:
+                    array.flags.writeable = False  # remembered: shared by every caller
+                found[k + 1] = kept
+                self._known[(start, k + 1)] = kept
+        return found
 
 
 def mahalanobis2(T_expected: np.ndarray, T_measured: np.ndarray, covariance: np.ndarray) -> float:
@@ -170,6 +206,7 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
     result = AcceptanceResult(accepted=list(range(n)), threshold=threshold)
     if config.loop_consistency == "none" or n == 0:
         return result
+    chain.prepare([(loop.i, loop.j) for loop in loops])
     survivors = []
     for k, loop in enumerate(loops):
         T_odo, cov_odo = chain.between(loop.i, loop.j)
@@ -209,6 +246,8 @@ def _largest_consistent_set(loops, candidates: list[int], chain: OdometryChain, 
 
     graph = nx.Graph()
     graph.add_nodes_from(candidates)
+    chain.prepare([pair for x, a in enumerate(candidates) for b in candidates[x + 1:]
+                   for pair in ((loops[a].i, loops[b].i), (loops[b].j, loops[a].j))])
     for x, a in enumerate(candidates):
         for b in candidates[x + 1:]:
             if pair_consistent(loops[a], loops[b], covariances[a], covariances[b], chain, threshold):
