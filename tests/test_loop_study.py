@@ -7,6 +7,7 @@ import json
 from click.testing import CliRunner
 
 from slam.cli import cli
+from slam.config import load_config
 
 REQUIRED = {"average_precision", "max_recall_at_100_precision", "recall_by_view_angle", "candidates", "time_s"}
 
@@ -28,7 +29,27 @@ def test_loops_command_on_fr1_rpy_with_ground_truth_poses(data_dir, tmp_path):
     assert report["_run"]["ground_truth"]["gt_pairs"] > 50
     assert len({report[m]["gt_pairs"] for m in ("hierarchical", "retrieval", "bow")}) == 1
     topology = json.loads((out / "hierarchical" / "topology.json").read_text())
-    assert topology["k"] >= 1 and topology["sequences"]
+    # The topology is HUTS's: K clusters by the elbow within the K range, sequences that are runs
+    # of consecutive keyframes inside one cluster, together covering every keyframe once, and
+    # links only between sequences at or above the sequence threshold.
+    ids = topology["keyframe_ids"]
+    assert topology["k"] == len(topology["clusters"]) and topology["k"] in topology["k_range"]
+    assert sorted(k for c in topology["clusters"] for k in c) == sorted(ids)
+    sequences = topology["sequences"]
+    assert sorted(k for q in sequences for k in q["keyframes"]) == sorted(ids)
+    position = {k: n for n, k in enumerate(ids)}
+    max_gap = load_config(out / "config.yaml").loops.hierarchical.max_gap   # keyframes of other clusters a run may skip
+    for q in sequences:
+        assert set(q["keyframes"]) <= set(topology["clusters"][q["cluster"]]), q
+        places = [position[k] for k in q["keyframes"]]
+        assert all(0 < b - a <= max_gap + 1 for a, b in zip(places, places[1:])), q
+    for c in range(topology["k"]):   # the runs are maximal: two runs of one cluster are further apart
+        runs = sorted([position[k] for k in q["keyframes"]] for q in sequences if q["cluster"] == c)
+        assert all(b[0] - a[-1] > max_gap + 1 for a, b in zip(runs, runs[1:])), (c, runs)
+    assert 1 < len(sequences) < len(ids)
+    links = topology["graph_edges"]
+    assert links and all(e["a"] != e["b"] and e["similarity"] >= topology["thresholds"]["sequence"]
+                         for e in links)
     for name in ("loops.md", "pr_curves.png", "view_angles.png", "loops_trajectory.png",
                  "hierarchical/topology.png", "hierarchical/candidates.csv", "config.yaml"):
         assert (out / name).is_file(), name
