@@ -1,6 +1,6 @@
 """`slam-app batch`: Ray tasks over many datasets, error rows, reruns, the fallback without Ray.
 
-Three tiny rendered clips (160x120, 20 frames) and one folder that is no dataset; the point is
+Three tiny rendered clips (160x120, 12 frames) and one folder that is no dataset; the point is
 the wiring around :func:`slam.compare.compare_modes`, which tests/test_compare.py checks.
 """
 
@@ -34,7 +34,7 @@ def folders(tmp_path_factory) -> list[Path]:
     paths = []
     for scene, seed in CLIPS:
         path = root / f"{scene}{seed}"
-        render_dataset(path, scene=scene, seed=seed, width=160, height=120, n_frames=20, progress=False)
+        render_dataset(path, scene=scene, seed=seed, width=160, height=120, n_frames=12, progress=False)
         paths.append(path)
     broken = root / "broken"
     broken.mkdir()
