@@ -433,24 +433,21 @@ def _optimise(tracking: TrackingOutput, odometry: list[OdometryEdge], loops: lis
 
 def _fuse(dataset: RGBDDataset, frame_poses: np.ndarray, tracking: TrackingOutput, config: SlamConfig,
           out_dir: Path, progress: bool, timings: dict) -> Path:
-    """Fuse the tracked frames at their final poses into mesh.ply: frames decoded ahead on a
-    second thread, and Open3D on every core (the same voxels as on one, see slam.threads)."""
+    """Fuse the tracked frames at their final poses into mesh.ply, the frames decoded ahead on a
+    second thread (the integration itself uses every core: TSDFMap.integrate)."""
     from tqdm import tqdm
 
     from slam.io.prefetch import prefetched
-    from slam.threads import open3d_all_threads
 
     start = time.perf_counter()
     tsdf = TSDFMap(dataset.intrinsics, config.mapping)
     usable = [k for k, s in enumerate(tracking.statuses) if s not in ("lost", "no_depth")]
     picks = usable[:: config.mapping.integrate_every]
     frames = prefetched((dataset[k] for k in picks), config.dataset.prefetch)
-    with open3d_all_threads():
-        for k, frame in zip(picks, tqdm(frames, total=len(picks), desc="fusion", unit="frame",
-                                        disable=not progress)):
-            tsdf.integrate(frame.rgb, frame.depth, frame_poses[k])
-        path = out_dir / "mesh.ply"
-        mesh = tsdf.write_mesh(path)
+    for k, frame in zip(picks, tqdm(frames, total=len(picks), desc="fusion", unit="frame", disable=not progress)):
+        tsdf.integrate(frame.rgb, frame.depth, frame_poses[k])
+    path = out_dir / "mesh.ply"
+    mesh = tsdf.write_mesh(path)
     timings["fusion"] = time.perf_counter() - start
     log.info("fused %d frames into %d vertices, %d triangles in %.1f s (%.1f frames/s)", len(picks),
              len(mesh.vertices), len(mesh.triangles), timings["fusion"],

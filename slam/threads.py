@@ -4,11 +4,12 @@ A deterministic run (``deterministic: true``, the default) holds Open3D to one t
 its parallel reductions (odometry's normal equations) and its ray casting give slightly
 different results on two threads. TSDF integration is not among them: every voxel is written
 by one thread from the same inputs, so its voxels are the same on any thread count (checked
-bit for bit on 1 and 2 threads, tests/test_threads.py), and the tracker's model integration
-uses every core, as the final fusion (slam.pipeline) does. Only the order of the blocks in the
-hash map's buffer varies with the thread count; ray casting reads voxels by key and does not
-see it (the tracked trajectories stay byte for byte those of one thread), while a mesh
-extracted from such a grid lists the same vertices in another order.
+bit for bit on 1 and 2 threads, tests/test_threads.py), and it uses every core, in the tracker's
+model and in the final map (slam.backend.mapping.TSDFMap.integrate). Only the order of the
+blocks in the hash map's buffer could vary; ray casting reads voxels by key, and the blocks are
+allocated at the run's one thread, so the tracked trajectories stay byte for byte those of one
+thread. Mesh extraction is left at the run's limit: on two threads it lists the same vertices
+in another order each run, and mesh.ply would not be repeatable.
 """
 
 from __future__ import annotations

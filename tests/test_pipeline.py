@@ -114,6 +114,9 @@ def test_same_config_same_trajectory(room, tmp_path):
     a = _run(room, tmp_path / "a", "dataset.last=19")
     b = _run(room, tmp_path / "b", "dataset.last=19")
     np.testing.assert_array_equal(a.trajectory.poses, b.trajectory.poses)
+    # and the same mesh, byte for byte: integration on every core gives the same voxels, and the
+    # extraction, whose vertex order follows the thread count, keeps the run's one thread
+    assert (tmp_path / "a" / "mesh.ply").read_bytes() == (tmp_path / "b" / "mesh.ply").read_bytes()
 
 
 def test_zero_depth_frames_are_reported_and_skipped_in_fusion(room, tmp_path):

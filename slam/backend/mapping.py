@@ -37,6 +37,7 @@ import open3d.core as o3c
 
 from slam.config import MappingConfig
 from slam.io.atomic import atomic_path
+from slam.threads import open3d_all_threads
 from slam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -137,9 +138,10 @@ class TSDFMap:
         blocks = self._grid.compute_unique_block_coordinates(
             depth_image, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
         )
-        self._grid.integrate(
-            blocks, depth_image, color_image, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
-        )
+        with open3d_all_threads():  # the same voxels on any thread count (slam.threads)
+            self._grid.integrate(
+                blocks, depth_image, color_image, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
+            )
         self._frames += 1
         self._seconds += time.perf_counter() - start
 
