@@ -154,8 +154,9 @@ class OdometryChain:
             return np.eye(4), np.zeros((6, 6))
         if i > j:
             return inverse(*self.between(j, i))
-        known = self._known.get((i, j))
-        return known if known is not None else self._walk(i, {j})[j]
+        if (i, j) not in self._known:
+            self._walk(i, {j})
+        return self._known[(i, j)]
 
     def prepare(self, pairs) -> None:
         """Compute and remember ``between`` for every (i, j) of ``pairs`` (either order)."""
@@ -167,24 +168,18 @@ class OdometryChain:
         for start, ends in targets.items():
             self._walk(start, ends)
 
-    def _walk(self, start: int, ends: set[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """(T, Sigma) from ``start`` to every keyframe of ``ends`` (all later), remembered."""
+    def _walk(self, start: int, ends: set[int]) -> None:
+        """Remember (T, Sigma) from ``start`` to every keyframe of ``ends`` (all later)."""
         if self._inverse_adjoints is None:
             self._inverse_adjoints = [adjoint(np.linalg.inv(T)) for T, _ in self.steps]
         T, S = np.eye(4), np.zeros((6, 6))
-        found = {}
         for k in range(start, max(ends)):
-            T_k, S_k = self.steps[k]
             A = self._inverse_adjoints[k]
-            S = A @ S @ A.T + S_k
-            T = T @ T_k
+            S = A @ S @ A.T + self.steps[k][1]
+            T = T @ self.steps[k][0]   # both new arrays each step: safe to keep
             if k + 1 in ends:
-                kept = (T.copy(), S.copy())
-                for array in kept:
-                    array.flags.writeable = False  # remembered: shared by every caller
-                found[k + 1] = kept
-                self._known[(start, k + 1)] = kept
-        return found
+                T.flags.writeable = S.flags.writeable = False  # remembered: shared by every caller
+                self._known[(start, k + 1)] = (T, S)
 
 
 def mahalanobis2(T_expected: np.ndarray, T_measured: np.ndarray, covariance: np.ndarray) -> float:

@@ -66,8 +66,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 # Random pairs drawn to estimate a percentile threshold.
-_DOT_CHUNK = 1024  # pairs per chunk of percentile_threshold's dot products
 _PERCENTILE_SAMPLE = 200_000
+_DOT_CHUNK = 1024  # pairs per chunk of percentile_threshold's dot products
 
 
 # --- step 1: clusters ----------------------------------------------------------------------
