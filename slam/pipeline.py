@@ -88,9 +88,13 @@ def prepare(config: SlamConfig) -> None:
         o3d.utility.set_max_threads(1)
 
 
-def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool = True) -> RunResult:
+def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool = True,
+        tracking: Optional[TrackingOutput] = None) -> RunResult:
     """Run the whole SLAM on ``dataset`` and write the run folder ``out_dir``.
 
+    tracking: the output of an earlier :func:`track` of this dataset with this config, used
+    instead of tracking again (several loop-closure runs over one tracking, as ``compare`` does
+    in one call); its seconds are reported as the tracking stage's.
     Returns the RunResult; raises SlamError for known problems (e.g. too few frames).
     """
     out_dir = Path(out_dir)
@@ -102,7 +106,12 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         log.info("slam-app %s: %s (%d frames, %s layout) -> %s", __version__, dataset.root, len(dataset),
                  dataset.layout, out_dir)
         files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
-        tracking = track(dataset, config, progress, timings)
+        if tracking is None:
+            tracking = track(dataset, config, progress, timings)
+        else:
+            if len(tracking.statuses) != len(dataset):
+                raise ValueError(f"the tracking given has {len(tracking.statuses)} frames, the dataset {len(dataset)}")
+            timings["tracking"] = tracking.seconds
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
         descriptors = None
         if config.loops.mode != "none":

@@ -201,7 +201,7 @@ def tiny_dataset(tmp_path: Path) -> Callable[..., tuple[Path, TinyScene]]:
 # pytest-xdist's --dist loadscope each module runs on one worker, and starting the long ones
 # first keeps the two workers busy to the end instead of leaving one alone with the last long
 # module. Order only; every test still runs.
-LONGEST_MODULES_FIRST = ("test_loop_closure_e2e.py", "test_batch.py", "test_compare.py", "test_pipeline.py",
+LONGEST_MODULES_FIRST = ("test_e2e_corridor.py", "test_e2e_room.py", "test_batch.py", "test_compare.py", "test_pipeline.py",
                          "test_synth.py", "test_tracking.py", "test_loop_study.py", "test_descriptors.py")
 
 

@@ -1,7 +1,7 @@
 """`slam-app batch`: Ray tasks over many datasets, error rows, reruns, the fallback without Ray.
 
-Three tiny rendered clips (160x120, 12 frames) and one folder that is no dataset; the point is
-the wiring around :func:`slam.compare.compare_modes`, which tests/test_compare.py checks.
+Two tiny rendered clips (the room and the office, 160x120, 12 frames) and one folder that is no
+dataset; the point is the wiring around :func:`slam.compare.compare_modes`, which tests/test_compare.py checks.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from slam.synth import render_dataset
 
 SMALL = ["tracking.scale=1.0", "tracking.keyframe_scale=1.0", "tracking.keyframe_max_gap=5"]
 MODES = ["none", "hierarchical"]
-CLIPS = [("room", 0), ("room", 1), ("office", 0)]
+CLIPS = [("room", 0), ("office", 0)]
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +58,35 @@ def _figures(summary: dict) -> dict:
             for name, entry in summary["datasets"].items()}
 
 
+# First in the module: it renders the clips (the folders fixture), so that the Ray batch's own
+# setup below is Ray's start and the tasks alone.
+def test_dataset_list_names_and_task_keys(folders, tmp_path):
+    listing = tmp_path / "l.txt"
+    (tmp_path / "a" / "room0").mkdir(parents=True)
+    listing.write_text(f"a/room0   # relative to the list\n\n{folders[0]}\n{folders[0]}\n")
+    paths = dataset_paths([], listing)
+    assert paths == [tmp_path / "a" / "room0", folders[0]]          # repeats dropped, order kept
+    tasks = make_tasks(paths, tmp_path / "out", load_config(None), ["none"], experiment="noisy-odometry", seeds=2)
+    assert [t.key for t in tasks] == ["room0", "room0/seed-0", "room0/seed-1", "room0-2", "room0-2/seed-0",
+                                      "room0-2/seed-1"]
+    assert tasks[2].config.experiment.noisy_odometry.first_seed == 1
+    assert tasks[2].config.experiment.noisy_odometry.seeds == 1
+    assert len({t.fingerprint() for t in tasks}) == len(tasks)
+    with pytest.raises(SlamError, match="no dataset given"):
+        dataset_paths([], None)
+    with pytest.raises(SlamError, match="cannot read the dataset list"):
+        dataset_paths([], tmp_path / "missing.txt")
+    with pytest.raises(SlamError, match="--seeds needs --experiment"):
+        make_tasks(paths, tmp_path, load_config(None), ["none"], seeds=3)
+    with pytest.raises(SlamError, match="inside the dataset folder"):
+        make_tasks(paths, folders[0] / "runs", load_config(None), ["none"])
+
+
 def test_local_ray_runs_every_dataset_and_the_broken_one_becomes_an_error_row(ray_batch, folders):
     data = json.loads((ray_batch.out_dir / "batch.json").read_text())
     assert data["backend"] == "ray"
-    assert list(data["datasets"]) == ["room0", "room1", "office0", "broken"]
-    for name in ("room0", "room1", "office0"):
+    assert list(data["datasets"]) == ["room0", "office0", "broken"]
+    for name in ("room0", "office0"):
         entry = data["datasets"][name]
         assert entry["status"] == "done" and entry["error"] is None, entry
         assert set(entry["modes"]) == set(MODES)
@@ -76,8 +100,8 @@ def test_local_ray_runs_every_dataset_and_the_broken_one_becomes_an_error_row(ra
     broken = data["datasets"]["broken"]
     assert broken["status"] == "error" and "no known dataset layout" in broken["error"]
     assert broken["modes"] == {}
-    # none's ratio to itself is 1 over the three datasets with figures
-    assert data["mean_ate_ratio_to_none"]["none"] == {"mean": pytest.approx(1.0), "datasets": 3}
+    # none's ratio to itself is 1 over the two datasets with figures
+    assert data["mean_ate_ratio_to_none"]["none"] == {"mean": pytest.approx(1.0), "datasets": 2}
     ratios = [e["modes"]["hierarchical"]["ate_rmse"] / e["modes"]["none"]["ate_rmse"]
               for e in data["datasets"].values() if e["modes"]]
     assert data["mean_ate_ratio_to_none"]["hierarchical"]["mean"] == pytest.approx(np.mean(ratios))
@@ -85,24 +109,24 @@ def test_local_ray_runs_every_dataset_and_the_broken_one_becomes_an_error_row(ra
 
 def test_batch_table_and_report_link_every_dataset(ray_batch):
     table = (ray_batch.out_dir / "batch.md").read_text()
-    for name in ("room0", "room1", "office0", "broken"):
+    for name in ("room0", "office0", "broken"):
         assert f"| {name} |" in table
     assert "mean ATE / none's" in table
     page = (ray_batch.out_dir / "report.html").read_text()
-    for name in ("room0", "room1", "office0"):
+    for name in ("room0", "office0"):
         assert f'<a href="{name}/report.html">{name}</a>' in page
-    assert page.count("<tr>") == 1 + 4 + 1   # header, four datasets, the mean row
+    assert page.count("<tr>") == 1 + 3 + 1   # header, three datasets, the mean row
 
 
 def test_rerun_skips_the_finished_datasets_and_redoes_the_failed_one(ray_batch, folders):
     out = ray_batch.out_dir
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/comparison.json")}
     stamps.update({p: p.stat().st_mtime_ns for p in out.glob("*/task.json")})
-    assert len(stamps) == 6
+    assert len(stamps) == 4
     again = run_batch(folders, out, load_config(None, SMALL), MODES, mesh=False, serial=True, progress=False)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps    # untouched
     entries = again.summary["datasets"]
-    assert [entries[n]["reused"] for n in ("room0", "room1", "office0")] == [True, True, True]
+    assert [entries[n]["reused"] for n in ("room0", "office0")] == [True, True]
     assert entries["broken"]["status"] == "error" and not entries["broken"]["reused"]
     assert _figures(again.summary) == _figures(ray_batch.summary)
     # a changed config is other work: that dataset is redone
@@ -116,13 +140,13 @@ def test_without_ray_the_cli_runs_the_same_tasks_in_process_with_the_same_figure
                                                                                     monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)   # `import ray` raises ImportError
     listing = tmp_path / "datasets.txt"
-    listing.write_text("# the three clips and the broken folder\n" + "\n".join(str(p) for p in folders) + "\n")
+    listing.write_text("# the two clips and the broken folder\n" + "\n".join(str(p) for p in folders) + "\n")
     out = tmp_path / "out"
     args = ["batch", "--list", str(listing), "-o", str(out), "--modes", ",".join(MODES), "--no-mesh",
             "--no-progress", *[a for s in SMALL for a in ("--set", s)]]
     res = CliRunner().invoke(cli, args, catch_exceptions=False)
     assert res.exit_code == 1, res.output     # one dataset failed
-    assert "1 of 4 datasets failed: broken" in res.stderr
+    assert "1 of 3 datasets failed: broken" in res.stderr
     assert "| room0 | done |" in res.stdout
     data = json.loads((out / "batch.json").read_text())
     assert data["backend"] == "serial"
@@ -212,39 +236,17 @@ class _FakeRay:
 
 
 def test_a_dead_worker_is_an_error_row_and_never_more_tasks_than_slots(folders, tmp_path, monkeypatch):
-    fake_ray = _FakeRay(crash="room1")
+    fake_ray = _FakeRay(crash="office0")
     monkeypatch.setattr(batch, "_import_ray", lambda address: fake_ray)
     monkeypatch.setattr(batch, "run_task", lambda task: {
         "key": task.key, "name": task.name, "seed": None, "dataset": task.dataset, "status": "done", "error": None,
         "seconds": 0.1, "modes": {"none": {"ate_rmse": 0.02}}, "report": f"{task.name}/report.html"})
     result = run_batch(folders, tmp_path / "out", load_config(None), ["none"], mesh=False, progress=False)
     statuses = {n: (e["status"], e["error"]) for n, e in result.summary["datasets"].items()}
-    assert statuses["room1"] == ("error", "the task's worker failed: RuntimeError: worker died")
-    assert statuses["room0"] == statuses["office0"] == statuses["broken"] == ("done", None)
+    assert statuses["office0"] == ("error", "the task's worker failed: RuntimeError: worker died")
+    assert statuses["room0"] == statuses["broken"] == ("done", None)
     assert fake_ray.most_pending == 2      # two CPUs, one CPU a task
     assert not fake_ray.up                 # the embedded Ray is stopped again
-
-
-def test_dataset_list_names_and_task_keys(folders, tmp_path):
-    listing = tmp_path / "l.txt"
-    (tmp_path / "a" / "room0").mkdir(parents=True)
-    listing.write_text(f"a/room0   # relative to the list\n\n{folders[0]}\n{folders[0]}\n")
-    paths = dataset_paths([], listing)
-    assert paths == [tmp_path / "a" / "room0", folders[0]]          # repeats dropped, order kept
-    tasks = make_tasks(paths, tmp_path / "out", load_config(None), ["none"], experiment="noisy-odometry", seeds=2)
-    assert [t.key for t in tasks] == ["room0", "room0/seed-0", "room0/seed-1", "room0-2", "room0-2/seed-0",
-                                      "room0-2/seed-1"]
-    assert tasks[2].config.experiment.noisy_odometry.first_seed == 1
-    assert tasks[2].config.experiment.noisy_odometry.seeds == 1
-    assert len({t.fingerprint() for t in tasks}) == len(tasks)
-    with pytest.raises(SlamError, match="no dataset given"):
-        dataset_paths([], None)
-    with pytest.raises(SlamError, match="cannot read the dataset list"):
-        dataset_paths([], tmp_path / "missing.txt")
-    with pytest.raises(SlamError, match="--seeds needs --experiment"):
-        make_tasks(paths, tmp_path, load_config(None), ["none"], seeds=3)
-    with pytest.raises(SlamError, match="inside the dataset folder"):
-        make_tasks(paths, folders[0] / "runs", load_config(None), ["none"])
 
 
 def test_a_task_on_a_path_this_node_cannot_see_says_so(tmp_path):

@@ -238,3 +238,13 @@ def test_verified_loops_enter_the_pose_graph(room, tmp_path):
         gi, gj = (ds.frame_poses[keyframe_frames[n]] for n in (edge.target_node_id, edge.source_node_id))
         error = np.linalg.inv(np.linalg.inv(gi) @ gj) @ np.asarray(edge.transformation)
         assert np.linalg.norm(error[:3, 3]) < 0.05
+
+
+def test_run_refuses_a_tracking_of_other_frames(room, tmp_path):
+    from slam.frontend.tracking import TrackingOutput
+
+    config = load_config(None, FAST)
+    tracking = TrackingOutput(frame_poses=np.tile(np.eye(4), (3, 1, 1)), timestamps=np.arange(3.0),
+                              statuses=["tracked"] * 3, frame_keyframe=np.zeros(3, int), keyframes=[], links=[])
+    with pytest.raises(ValueError, match="has 3 frames, the dataset 45"):
+        run(open_dataset(room, config.dataset), config, tmp_path / "run", progress=False, tracking=tracking)
