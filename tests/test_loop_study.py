@@ -16,9 +16,12 @@ def test_loops_command_on_fr1_rpy_with_ground_truth_poses(data_dir, tmp_path):
     out = tmp_path / "loops"
     result = CliRunner().invoke(cli, ["loops", str(data_dir / "tum_fr1_rpy"), "-o", str(out), "--poses", "gt",
                                       "--stride", "2", "--modes", "hierarchical,retrieval,bow,none",
-                                      # wiring, not BoW's quality: a 250-word vocabulary instead
-                                      # of 1000 (this test alone 16.9 -> 12.9 s, imports included)
+                                      # wiring, not the descriptors' quality: a 250-word BoW
+                                      # vocabulary instead of 1000 (this test alone 16.9 -> 12.9 s,
+                                      # imports included) and the VLAD one fitted on 20 000
+                                      # sampled RootSIFT instead of 50 000
                                       "--set", "descriptors.bow_vocabulary_size=250",
+                                      "--set", "descriptors.vocabulary_samples=20000",
                                       "--no-progress"], obj={})
     assert result.exit_code == 0, result.output
     report = json.loads((out / "loop_eval.json").read_text())
