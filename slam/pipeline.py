@@ -133,8 +133,9 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     ``verifier``, whose caches may be shared between modes), optimise, write the run folder,
     fuse the mesh (unless ``mesh`` is False) and the metrics. ``timings`` holds the stages
     already done (tracking, description) and receives this call's. ``last_mode``: no later
-    call verifies with ``verifier``, so its caches are released before fusion (which needs the
-    memory: the peak of a long run is the fusion grid's mesh extraction)."""
+    call verifies with ``verifier`` or detects on ``descriptors``, so the verifier's caches and the
+    descriptors' local features are released before fusion (which needs the memory: the peak of
+    a long run is the fusion grid's mesh extraction)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = dict(timings)
@@ -142,6 +143,8 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
     loops, loop_report = find_loops(tracking.keyframes, descriptors, verifier, config, progress, timings)
     if last_mode:
         verifier.release()
+        if descriptors is not None:
+            descriptors.release_local_features()
     errors = _edge_errors(loops, tracking, dataset)
     odometry = odometry_edges(tracking, config.pose_graph)
     graph_result = _optimise(tracking, odometry, loops, config, timings)

@@ -31,6 +31,7 @@ from slam.frontend.descriptors import (
     save_vocabulary_file,
 )
 from slam.synth import Renderer, build_scene, camera_intrinsics, frame_rng
+from slam.frontend.verify import local_features_of
 from slam.types import Keyframe
 
 INTRINSICS = camera_intrinsics(320, 240)
@@ -532,3 +533,22 @@ def test_bow_vocabulary_is_fitted_on_first_use_with_the_words_an_eager_fit_gives
             np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(d.bow.idf, eager.bow.idf)
         assert d.has_bow
+
+
+def test_released_local_features_are_gone_and_the_rest_stays(vlad_run):
+    # What close_loops_and_map does for the last mode before fusion, the peak of a long run.
+    keyframes, config, cache = vlad_run["keyframes"], vlad_run["config"], vlad_run["cache"]
+    lazy = describe_keyframes(keyframes, config, cache_dir=cache)        # from the cache
+    fitted = describe_keyframes(keyframes, config, cache_dir=cache)
+    words = [w.copy() for w in fitted.words]                              # BoW fitted before the release
+    before = lazy.global_descriptors.copy()
+    assert sum(len(x) for x in lazy.local_descriptors) > 1000
+    for d in (lazy, fitted):
+        d.release_local_features()
+        assert d.local_descriptors == [] and d.keypoints == [] and local_features_of(d) == {}
+    np.testing.assert_array_equal(lazy.global_descriptors, before)
+    assert lazy.vlad.encode(np.ones((3, 128), np.float32)).shape == before.shape[1:]
+    for a, b in zip(fitted.words, words):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(SlamError, match="released"):
+        lazy.bow

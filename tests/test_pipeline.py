@@ -216,10 +216,18 @@ def test_interrupt_during_fusion_keeps_finished_outputs(room, tmp_path, monkeypa
     assert not list(out.glob(".*tmp*"))
 
 
-def test_verified_loops_enter_the_pose_graph(room, tmp_path):
+def test_verified_loops_enter_the_pose_graph(room, tmp_path, monkeypatch):
     # A 1.5 s clip has no real loop; a 0.3 s temporal window lets retrieval propose nearby
     # keyframes (one every 5 frames at least), which is enough to exercise describe -> detect ->
     # verify -> optimise.
+    import slam.pipeline as pipeline
+    from slam.frontend.descriptors import KeyframeDescriptors
+
+    order = []  # the description's local features are released before fusion, the run's peak
+    real_release, real_fuse = KeyframeDescriptors.release_local_features, pipeline._fuse
+    monkeypatch.setattr(KeyframeDescriptors, "release_local_features",
+                        lambda self: (order.append("release"), real_release(self))[1])
+    monkeypatch.setattr(pipeline, "_fuse", lambda *a, **k: (order.append("fuse"), real_fuse(*a, **k))[1])
     result = _run(room, tmp_path / "run", "loops.mode=retrieval", "loops.retrieval.temporal_window_s=0.3",
                   "verify.max_candidates=4", "tracking.keyframe_max_gap=5")
     loops = result.metrics["loops"]
@@ -228,6 +236,7 @@ def test_verified_loops_enter_the_pose_graph(room, tmp_path):
     rows = (tmp_path / "run" / "loops.csv").read_text().splitlines()
     assert rows[0] == "i,j,score,fate,reason,sigma_m,sigma_deg,gt_error_m,gt_error_deg,odometry_error_m,odometry_error_deg" and len(rows) == 1 + loops["candidates"]
     assert loops["verified"] >= 1
+    assert order == ["release", "fuse"]
     # Every loop edge kept in the graph agrees with the ground truth.
     ds = open_dataset(room)
     graph = o3d.io.read_pose_graph(str(tmp_path / "run" / "pose_graph.json"))

@@ -134,7 +134,7 @@ def test_release_drops_the_caches_but_keeps_the_outcomes(keyframes):
     assert verifier._features and verifier._images
     cost = verifier.cost([(0, 1)])
     verifier.release()
-    assert not verifier._features and not verifier._images
+    assert not verifier._features and not verifier._images and verifier.local_features is None
     again = verifier.verify(LoopCandidate(0, 1, 0.5))   # answered from the outcome, charged the same
     assert isinstance(again, LoopEdge) and np.array_equal(again.T_ij, first.T_ij)
     assert verifier.cost([(0, 1)]) == cost and not verifier._features

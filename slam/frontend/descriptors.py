@@ -304,6 +304,7 @@ class KeyframeDescriptors:
     pca: Optional[PcaWhitening] = None
     bag: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, repr=False)
     bow_config: Optional[DescriptorConfig] = field(default=None, repr=False)
+    released: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.bag is None and self.bow_config is None:
@@ -325,8 +326,21 @@ class KeyframeDescriptors:
         """Whether the BoW vocabulary and words exist yet (else the first use fits them)."""
         return self.bag is not None
 
+    def release_local_features(self) -> None:
+        """Drop the local features (RootSIFT and keypoints, ~0.5 MB a keyframe) once nothing will
+        detect or verify with them: what a long run holds at its memory peak, the mesh
+        extraction. The global descriptors, the encoders and the BoW words (if fitted) stay.
+        Afterwards ``local_descriptors`` and ``keypoints`` are empty lists, and a BoW fit needing
+        them raises :class:`SlamError`."""
+        self.local_descriptors = []
+        self.keypoints = []
+        self.released = True
+
     def _bag(self) -> tuple[BowVocabulary, list[np.ndarray]]:
         if self.bag is None:
+            if self.released:
+                raise SlamError("the local features of these descriptors were released; the BoW vocabulary "
+                                "can no longer be fitted on them")
             self.bag = _bag_of_words(self.local_descriptors, self.bow_config)
         return self.bag
 

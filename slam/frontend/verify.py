@@ -123,11 +123,13 @@ class Verifier:
                 + sum(self.feature_seconds.get(k, 0.0) for k in touched))
 
     def release(self) -> None:
-        """Drop the per-keyframe features and images (the ASIFT ones are ~1.5 MB a keyframe),
-        once no more pairs will be verified; the outcomes and the times stay, so verified pairs
-        are still answered and charged. A later new pair recomputes what it needs."""
+        """Drop the per-keyframe features and images (the ASIFT ones are ~1.5 MB a keyframe) and
+        the reference to the description's local features, once no more pairs will be verified;
+        the outcomes and the times stay, so verified pairs are still answered and charged. A
+        later new pair recomputes what it needs from the keyframe images."""
         self._features.clear()
         self._images.clear()
+        self.local_features = None
 
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
