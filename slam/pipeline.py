@@ -35,6 +35,7 @@ from slam.errors import SlamError
 from slam.frontend.tracking import TrackingOutput, track_dataset
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
+from slam.memory import return_freed_memory
 from slam.io.trajectory import write_tum
 from slam.types import LoopEdge, Trajectory
 
@@ -145,6 +146,7 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
         verifier.release()
         if descriptors is not None:
             descriptors.release_local_features()
+        return_freed_memory()
     errors = _edge_errors(loops, tracking, dataset)
     odometry = odometry_edges(tracking, config.pose_graph)
     graph_result = _optimise(tracking, odometry, loops, config, timings)
