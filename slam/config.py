@@ -481,6 +481,9 @@ class DescriptorConfig(_Closed):
         50000, ge=100,
         description="RootSIFT descriptors sampled from the run's keyframes to fit each vocabulary",
     )
+    vocabulary_iterations: int = Field(
+        100, ge=1, description="most Lloyd iterations of the VLAD vocabulary's k-means (it stops earlier once converged)"
+    )
     vocabulary_file: Optional[Path] = Field(
         None,
         description="an .npz from slam.frontend.descriptors.save_vocabulary_file: vocabularies "

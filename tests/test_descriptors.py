@@ -552,3 +552,15 @@ def test_released_local_features_are_gone_and_the_rest_stays(vlad_run):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(SlamError, match="released"):
         lazy.bow
+
+
+def test_vlad_vocabulary_iterations_reach_the_kmeans(vlad_run, monkeypatch):
+    local = vlad_run["result"].local_descriptors
+    one, many = (descriptors_module.fit_centres(local, 8, 2000, 0, minibatch=False, iterations=n) for n in (1, 50))
+    assert one.shape == many.shape == (8, 128) and not np.allclose(one, many)
+    seen = {}
+    real = descriptors_module.fit_centres
+    monkeypatch.setattr(descriptors_module, "fit_centres",
+                        lambda *a, **k: (seen.update(k), real(*a, **k))[1])
+    descriptors_module._vlad_vocabulary(local, DescriptorConfig(vocabulary_size=8, vocabulary_iterations=7))
+    assert seen["iterations"] == 7

@@ -499,7 +499,8 @@ def _local_features(keyframes: Sequence[Keyframe], config: DescriptorConfig, fin
 
 
 # -- vocabularies ---------------------------------------------------------------------------------
-def fit_centres(local: Sequence[np.ndarray], size: int, samples: int, seed: int, minibatch: bool) -> np.ndarray:
+def fit_centres(local: Sequence[np.ndarray], size: int, samples: int, seed: int, minibatch: bool,
+                iterations: int = 100) -> np.ndarray:
     """k-means++ (seeded, sklearn) centres (size, 128) float32 of at most ``samples`` local
     descriptors drawn uniformly from all keyframes. ``minibatch``: MiniBatchKMeans (for large
     vocabularies) instead of Lloyd's KMeans. Raises SlamError with fewer descriptors than words.
@@ -527,7 +528,7 @@ def fit_centres(local: Sequence[np.ndarray], size: int, samples: int, seed: int,
     if minibatch:
         model = MiniBatchKMeans(n_clusters=size, init="k-means++", n_init=1, batch_size=4096, random_state=seed)
     else:
-        model = KMeans(n_clusters=size, init="k-means++", n_init=1, max_iter=100, random_state=seed)
+        model = KMeans(n_clusters=size, init="k-means++", n_init=1, max_iter=iterations, random_state=seed)
     with _one_thread():
         model.fit(data)
     return model.cluster_centers_.astype(np.float32)
@@ -541,7 +542,7 @@ def _vlad_vocabulary(local: list[np.ndarray], config: DescriptorConfig) -> VladE
     if vlad_centres is None:
         start = time.perf_counter()
         vlad_centres = fit_centres(local, config.vocabulary_size, config.vocabulary_samples, config.seed,
-                                   minibatch=False)
+                                   minibatch=False, iterations=config.vocabulary_iterations)
         log.info("fitted a %d-word VLAD vocabulary on the keyframes in %.1f s", config.vocabulary_size,
                  time.perf_counter() - start)
     return VladEncoder(vlad_centres, config.intra_normalise, config.power_normalise)
