@@ -16,16 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slam.config import load_config
-from slam.eval.overlap import view_angle_deg
-from slam.io import open_dataset
 from slam.compare import _loop_ground_truth
 from slam.eval.loops import evaluate_candidates
+from slam.eval.overlap import view_angle_deg
 from slam.frontend.loops import detect_loops
-from slam.pipeline import describe, prepare, run, track
+from slam.io import open_dataset
+from slam.pipeline import describe, run
 from slam.synth import render_dataset
-from test_e2e_room import COARSE_TRACKING, ate_and_spread
-from test_pipeline import FAST, _check_outputs
+from test_e2e_room import COARSE_TRACKING, ate_and_spread, track_once
+from test_pipeline import _check_outputs
 
 # A fixed count of candidates instead of a time budget, so that the test verifies the same ones
 # on any machine; the VLAD vocabulary fitted on 20 000 sampled RootSIFT (see test_e2e_room.py).
@@ -46,10 +45,7 @@ def corridor_out_and_back(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def corridor_tracked(corridor_out_and_back):
-    config = load_config(None, [*FAST, *CORRIDOR])
-    dataset = open_dataset(corridor_out_and_back, config.dataset)
-    prepare(config)
-    return dataset, config, track(dataset, config, False, {})
+    return track_once(corridor_out_and_back, CORRIDOR)
 
 
 @pytest.fixture(scope="module")

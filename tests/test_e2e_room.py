@@ -56,12 +56,18 @@ def room_walk_unregistered(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def room_tracked(room_walk_unregistered):
-    config = load_config(None, [*FAST, *ROOM])
-    dataset = open_dataset(room_walk_unregistered, config.dataset)
+def track_once(folder: Path, overrides: list[str]):
+    """(dataset, config, tracking): the folder tracked as ``run`` would with these overrides,
+    for the module's tests to share (``run(..., tracking=)`` takes it up)."""
+    config = load_config(None, [*FAST, *overrides])
+    dataset = open_dataset(folder, config.dataset)
     prepare(config)
     return dataset, config, track(dataset, config, False, {})
+
+
+@pytest.fixture(scope="module")
+def room_tracked(room_walk_unregistered):
+    return track_once(room_walk_unregistered, ROOM)
 
 
 def ate_and_spread(timestamps, poses, dataset) -> tuple[float, float]:
