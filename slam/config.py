@@ -97,6 +97,13 @@ class TrackingConfig(_Closed):
         description="corners per frame for the optical flow (guess: optical_flow); 0 disables "
                     "the motion guess altogether",
     )
+    guess_anchor: bool = Field(
+        True,
+        description="optical_flow: follow one frame's corners through the frames after it (the "
+                    "anchor, renewed when half its tracks are gone) and, where the dense step is "
+                    "ill-conditioned, take its weak directions from PnP against the anchor's depth "
+                    "instead of from the guess chained frame to frame (whose error grows along a wall)",
+    )
     sift_features: int = Field(
         800, ge=1, description="SIFT keypoints per frame where SIFT is used (guess: sift, or the "
                                "fallback when the optical flow finds no pose)",

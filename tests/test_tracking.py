@@ -191,6 +191,26 @@ def test_sliding_along_a_single_wall_is_taken_from_the_features_not_silently_los
     assert np.linalg.norm(travelled - truth) < 0.04, (travelled, truth)
 
 
+def test_an_anchored_guess_does_not_drift_going_back_and_forth_along_a_wall():
+    # Along a wall the weak directions come from the guess. Chained frame to frame, its error
+    # grows with every frame; from PnP against one anchor frame it stays that of the anchor while
+    # the same corners stay in view. 4 swings of 30 cm in 6 s: measured 4.3 cm chained, 1.9 cm
+    # anchored at the end (2.6 cm and 1.8 cm after 3 s).
+    from slam.config import SlamConfig
+    from slam.pipeline import prepare
+
+    prepare(SlamConfig())
+    clip = WallClip(n=180)
+    clip.poses[:, 0, 3] = 0.15 * np.sin(2 * np.pi * np.arange(len(clip)) / 45.0)
+    final = {}
+    for anchored in (False, True):
+        out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, guess_anchor=anchored))
+        assert out.counts.get("degenerate", 0) >= 0.9 * len(clip) and out.lost_frames == 0, out.counts
+        moved = out.frame_poses[:, :3, 3] - out.frame_poses[0, :3, 3]
+        final[anchored] = float(np.linalg.norm(moved[-1] - (clip.poses[-1, :3, 3] - clip.poses[0, :3, 3])))
+    assert final[True] < 0.03 and final[True] < 0.6 * final[False], final
+
+
 def test_a_single_wall_without_a_feature_guess_is_reported_lost():
     from slam.config import SlamConfig
     from slam.pipeline import prepare

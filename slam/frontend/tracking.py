@@ -78,6 +78,16 @@ class _FeatureFrame:
     sift: Optional[tuple[np.ndarray, Optional[np.ndarray]]] = None  # (uv (N, 2), descriptors), lazily
 
 
+@dataclass
+class _Anchor:
+    """One frame's corners followed through the frames after it (guess_anchor)."""
+
+    points: np.ndarray  # (N, 3) back-projected, in the anchor frame's camera
+    uv: np.ndarray  # (N, 2) float32, where the last remembered frame sees them
+    pose: np.ndarray  # T_world_cam of the anchor frame
+    start: int  # tracks when it was made
+
+
 def rotation_angle_deg(rotation: np.ndarray) -> float:
     """Angle of a 3x3 rotation matrix, degrees."""
     cos = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
@@ -218,6 +228,8 @@ class Tracker:
         self.references = 0
         self._source: Optional[o3d.t.geometry.RGBDImage] = None
         self._previous: Optional[_FeatureFrame] = None
+        self._anchor: Optional[_Anchor] = None
+        self._anchor_next: Optional[_Anchor] = None  # the anchor followed into the current frame
         self._previous_pose = np.eye(4)
         self._previous_timestamp = 0.0
         self._velocity = np.eye(4)  # last accepted motion, T_prev_cur
@@ -245,6 +257,10 @@ class Tracker:
         keyframe = self._maybe_keyframe(frame, step)
         if keyframe is not None:
             step = TrackStep(**{**step.__dict__, "keyframe": keyframe})
+        if self.config.guess_anchor and step.status in (*self._MEASURED, "first"):
+            a = self._anchor
+            if a is None or len(a.points) < max(3 * self.config.pnp_min_inliers, a.start // 2):
+                self._anchor = self._new_anchor(features, step.pose)
         if step.status in self._MEASURED:
             self._since_reference += 1
             if keyframe is not None or self._since_reference >= self.config.reference_max_gap:
@@ -363,6 +379,8 @@ class Tracker:
         return TrackStep(frame.index, pose.copy(), "first", self.segment)
 
     def _remember(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray, motion: np.ndarray) -> None:
+        # The anchor's tracks must be where this frame sees them: followed here, or dropped.
+        self._anchor, self._anchor_next = self._anchor_next, None
         self._previous = features
         self._previous_pose = pose.copy()
         self._previous_timestamp = frame.timestamp
@@ -374,7 +392,11 @@ class Tracker:
         if dt <= 0:
             dt = 1.0 / self.rate_hz
         guess, inliers = self._feature_guess(features)
-        base = self._previous_pose @ (guess if guess is not None else self._velocity_for(dt))
+        chained = self._previous_pose @ (guess if guess is not None else self._velocity_for(dt))
+        anchored = self._anchored_pose(features) if cfg.guess_anchor and guess is not None else None
+        # The anchored pose, where there is one, is the guess: its error does not grow frame by
+        # frame (along a wall the dense step keeps the weak directions of the guess).
+        base = anchored if anchored is not None else chained
         fitness, dense_pose = self._dense(frame, base)
         if dense_pose is None or fitness < cfg.min_fitness:
             # Too little overlap with the reference (a wide jump): raycast the model at the
@@ -410,8 +432,11 @@ class Tracker:
                         inverse_reference @ dense_pose, inverse_reference @ base, self._weak
                     )
                     kind = "degenerate"
+            # A dense pose may disagree with an anchored guess whose tracks have gone bad (fast
+            # turns): it is kept if it agrees with the chained guess instead.
             if (candidate is not None and self._plausible(candidate, dt)
-                    and (guess is None or self._agrees(candidate, base))):
+                    and (guess is None or self._agrees(candidate, base)
+                         or (anchored is not None and self._agrees(candidate, chained)))):
                 pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
@@ -499,6 +524,33 @@ class Tracker:
         guess, sift_inliers = self._pnp(previous, *self._sift_matches(previous, current))
         return guess, max(inliers, sift_inliers)
 
+    def _new_anchor(self, features: Optional[_FeatureFrame], pose: np.ndarray) -> Optional[_Anchor]:
+        if features is None or features.corners is None or len(features.corners) == 0:
+            return None
+        points, mask = backproject(features.corners.astype(np.float64), features.depth, self.intrinsics)
+        if len(points) < self.config.pnp_min_inliers:
+            return None
+        return _Anchor(points, features.corners[mask].astype(np.float32), pose.copy(), len(points))
+
+    def _anchored_pose(self, current: Optional[_FeatureFrame]) -> Optional[np.ndarray]:
+        """T_world_cam of the current frame from PnP of the anchor's points, seen where the flow
+        takes its tracks; the surviving inlier tracks become the anchor if the frame is kept."""
+        self._anchor_next = None
+        anchor, previous = self._anchor, self._previous
+        if anchor is None or current is None or previous is None:
+            return None
+        end, found, _ = cv2.calcOpticalFlowPyrLK(
+            previous.gray, current.gray, anchor.uv.reshape(-1, 1, 2), None, winSize=(21, 21), maxLevel=3,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
+        )
+        found = found.reshape(-1).astype(bool)
+        points, uv = anchor.points[found], end.reshape(-1, 2)[found].astype(np.float64)
+        T_cur_anchor, inl = self._solve_pnp(points, uv)
+        if T_cur_anchor is None:
+            return None
+        self._anchor_next = _Anchor(points[inl], uv[inl].astype(np.float32), anchor.pose, anchor.start)
+        return anchor.pose @ np.linalg.inv(T_cur_anchor)
+
     def _flow(self, previous: _FeatureFrame, current: _FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (previous, current) of the previous frame's corners followed by pyramidal
         Lucas-Kanade flow."""
@@ -538,23 +590,32 @@ class Tracker:
         if len(prev_uv) < cfg.pnp_min_inliers:
             return None, 0
         points3d, mask = backproject(prev_uv, previous.depth, self.intrinsics)
-        points2d = cur_uv[mask]
+        T_cur_prev, inl = self._solve_pnp(points3d, cur_uv[mask])
+        if T_cur_prev is None:
+            return None, len(inl)
+        return np.linalg.inv(T_cur_prev), len(inl)
+
+    def _solve_pnp(self, points3d: np.ndarray, points2d: np.ndarray) -> tuple[Optional[np.ndarray], np.ndarray]:
+        """T_cam_points (4x4) from PnP RANSAC then iterative refinement on the inliers, and the
+        inlier indices; None (with what inliers there were) below pnp_min_inliers."""
+        cfg = self.config
+        none = np.zeros(0, np.int64)
         if len(points3d) < cfg.pnp_min_inliers:
-            return None, 0
+            return None, none
         K = self.intrinsics.matrix
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
             points3d, points2d, K, None, reprojectionError=cfg.pnp_reprojection_px,
             iterationsCount=200, flags=cv2.SOLVEPNP_EPNP,
         )
         if not ok or inliers is None or len(inliers) < cfg.pnp_min_inliers:
-            return None, 0 if inliers is None else len(inliers)
+            return None, none if inliers is None else inliers[:, 0]
         inl = inliers[:, 0]
         ok, rvec, tvec = cv2.solvePnP(points3d[inl], points2d[inl], K, None, rvec, tvec,
                                       useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-        T_cur_prev = np.eye(4)
-        T_cur_prev[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T_cur_prev[:3, 3] = tvec[:, 0]
-        return np.linalg.inv(T_cur_prev), len(inl)
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec[:, 0]
+        return T, inl
 
     def _maybe_keyframe(self, frame: Frame, step: TrackStep) -> Optional[Keyframe]:
         cfg = self.config
