@@ -245,6 +245,7 @@ class Tracker:
         """Track one frame; returns its pose (T_world_cam), status and, if any, its keyframe."""
         rgb, depth = self._resize(frame)
         features = self._features(rgb, depth)
+        self._anchor_next = None  # a lost frame's followed tracks are not where this one sees them
         if np.count_nonzero(depth) < self.config.min_valid_depth * depth.size:
             step = self._no_depth_step(frame, features)
         elif self._grid is None:
