@@ -99,10 +99,11 @@ class TrackingConfig(_Closed):
     )
     guess_anchor: bool = Field(
         True,
-        description="optical_flow: follow one frame's corners through the frames after it (the "
-                    "anchor, renewed when half its tracks are gone) and, where the dense step is "
-                    "ill-conditioned, take its weak directions from PnP against the anchor's depth "
-                    "instead of from the guess chained frame to frame (whose error grows along a wall)",
+        description="optical_flow: the guess is PnP against an anchor frame's depth, its corners "
+                    "followed through the frames after it (renewed when half its tracks are gone), "
+                    "instead of against the previous frame's (chained frame to frame, whose error grows "
+                    "along a wall, where the dense step keeps the guess's weak directions); the chained "
+                    "guess stays the fallback, and a dense pose agreeing with it is kept",
     )
     sift_features: int = Field(
         800, ge=1, description="SIFT keypoints per frame where SIFT is used (guess: sift, or the "

@@ -35,8 +35,8 @@ from slam.errors import SlamError
 from slam.frontend.tracking import TrackingOutput, track_dataset
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
-from slam.memory import return_freed_memory
 from slam.io.trajectory import write_tum
+from slam.memory import return_freed_memory
 from slam.types import LoopEdge, Trajectory
 
 log = logging.getLogger(__name__)

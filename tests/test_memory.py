@@ -8,7 +8,7 @@ import ctypes.util
 import slam.memory as memory
 
 
-def test_the_heap_is_trimmed_on_this_glibc_machine():
+def test_malloc_trim_is_found_and_called_on_this_glibc_machine():
     memory._malloc_trim.cache_clear()
     assert memory._malloc_trim() is not None      # Linux with glibc, as CI is
     assert memory.return_freed_memory() is True

@@ -304,7 +304,6 @@ class KeyframeDescriptors:
     pca: Optional[PcaWhitening] = None
     bag: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, repr=False)
     bow_config: Optional[DescriptorConfig] = field(default=None, repr=False)
-    released: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.bag is None and self.bow_config is None:
@@ -334,7 +333,12 @@ class KeyframeDescriptors:
         them raises :class:`SlamError`."""
         self.local_descriptors = []
         self.keypoints = []
-        self.released = True
+
+    @property
+    def released(self) -> bool:
+        """Whether :meth:`release_local_features` ran (a described keyframe always has its entry,
+        if an empty one)."""
+        return len(self.local_descriptors) != len(self.global_descriptors)
 
     def _bag(self) -> tuple[BowVocabulary, list[np.ndarray]]:
         if self.bag is None:

@@ -536,7 +536,6 @@ class Tracker:
     def _anchored_pose(self, current: Optional[_FeatureFrame]) -> Optional[np.ndarray]:
         """T_world_cam of the current frame from PnP of the anchor's points, seen where the flow
         takes its tracks; the surviving inlier tracks become the anchor if the frame is kept."""
-        self._anchor_next = None
         anchor, previous = self._anchor, self._previous
         if anchor is None or current is None or previous is None:
             return None
