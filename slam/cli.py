@@ -415,8 +415,9 @@ def demo_cmd(out_dir: Path, scene: str, n_frames: int, stride: int, modes: str, 
                               progress=not no_progress, overwrite=True, sensor=sensor, stride=stride)
     click.echo(f"rendered {rendered.n_frames} frames ({rendered.frames_per_second:.1f} frames/s) -> {data_dir}")
     # Meshes at 2 cm: a 320x240 pixel is 1-2 cm wide at the walk's 2-4 m, and fusing four modes at
-    # 1 cm took 90 s of the demo's 260 s.
-    config = load_config(None, [*SMALL_RENDER_OVERRIDES, "mapping.voxel_size=0.02"])
+    # 1 cm took 90 s of the demo's 260 s. Every second frame of the 10 Hz walk is fused (a frame
+    # every 5-10 cm of the walk; each mode's fusion took 8 s of the demo's 187 s with all of them).
+    config = load_config(None, [*SMALL_RENDER_OVERRIDES, "mapping.voxel_size=0.02", "mapping.integrate_every=2"])
     comparison = compare_modes(open_dataset(data_dir, config.dataset), config, names, out_dir / "compare",
                                progress=not no_progress)
     click.echo(comparison.table, nl=False)

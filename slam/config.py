@@ -521,12 +521,19 @@ class VerifyConfig(_Closed):
 
     seed: int = Field(0, description="seeds the PnP RANSAC")
     budget_s: float = Field(
-        30.0, ge=0,
-        description="seconds of verification per loop mode (each pair charged what it cost when verified, "
-                    "features included): candidates are verified in `order` until it is spent, the rest are "
-                    "listed in loops.csv as not verified and the log says so. 0 = no time limit. Where the "
-                    "budget binds, how many are verified depends on the machine's speed: for runs that must "
-                    "repeat exactly on any machine, set 0 and cap by max_candidates",
+        10.0, ge=0,
+        description="seconds of verification per loop mode at least (each pair charged what it cost when "
+                    "verified, features included); the budget is the larger of this and budget_fraction of "
+                    "the tracking stage's time, so that it grows with the recording and stays a minor part of "
+                    "a run. Candidates are verified in `order` until it is spent, the rest are listed in "
+                    "loops.csv as not verified and the log says so. 0 = no time limit. Where the budget binds, "
+                    "how many are verified depends on the machine's speed: for runs that must repeat exactly on "
+                    "any machine, set 0 and cap by max_candidates",
+    )
+    budget_fraction: float = Field(
+        0.25, ge=0,
+        description="the budget per mode as a fraction of the tracking stage's seconds, where that is more "
+                    "than budget_s (0: budget_s alone)",
     )
     max_candidates: int = Field(
         0, ge=0, description="verify at most this many candidates (0 = no count limit, only budget_s)"

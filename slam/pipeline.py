@@ -216,8 +216,9 @@ def new_verifier(keyframes: list, config: SlamConfig, descriptors=None):
 def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,
                timings: dict) -> tuple[list[LoopEdge], dict]:
     """Candidates of the configured mode, verified in ``verify.order`` (at most
-    ``verify.max_candidates``) until ``verify.budget_s`` is spent; returns the verified edges and
-    a report of every candidate's fate (for loops.csv / metrics)."""
+    ``verify.max_candidates``) until the budget (:func:`verification_budget`, from
+    ``timings["tracking"]``) is spent; returns the verified edges and a report of every
+    candidate's fate (for loops.csv / metrics)."""
     from tqdm import tqdm
 
     report: dict = {"mode": config.loops.mode, "candidates": 0, "verified": 0, "rejections": {}, "rows": []}
@@ -239,18 +240,20 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     report["injected"] = len(injected)
     edges: list[LoopEdge] = []
     rejections: dict[str, int] = {}
+    budget = verification_budget(vcfg, timings.get("tracking", 0.0))
+    report["budget_s"] = budget
     chosen, charged = [], 0.0  # the candidates tried, and what they cost
     bar = tqdm(queue, desc="verification", unit="candidate", disable=not progress)
     for candidate in bar:
-        if vcfg.budget_s and charged >= vcfg.budget_s:
+        if budget and charged >= budget:
             bar.close()
-            log.warning("loops (%s): verification budget verify.budget_s=%g s spent after %d of %d candidates; "
+            log.warning("loops (%s): verification budget of %.1f s (%s) spent after %d of %d candidates; "
                         "the rest are not verified (raise verify.budget_s, or 0 for no limit)",
-                        config.loops.mode, vcfg.budget_s, len(chosen), len(queue))
+                        config.loops.mode, budget, _budget_rule(vcfg), len(chosen), len(queue))
             break
         chosen.append(candidate)
         result = verifier.verify(candidate)
-        if vcfg.budget_s:
+        if budget:
             charged = verifier.cost([(c.i, c.j) for c in chosen])
         if isinstance(result, LoopEdge):
             edges.append(result)
@@ -260,7 +263,7 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
             rejections[gate] = rejections.get(gate, 0) + 1
             report["rows"].append((candidate, "rejected", result.reason))
     tried = {(c.i, c.j) for c in chosen}
-    limit = f"verify.budget_s={vcfg.budget_s:g} spent" if len(chosen) < len(queue) else \
+    limit = f"budget of {budget:.1f} s spent" if len(chosen) < len(queue) else \
         f"beyond verify.max_candidates={vcfg.max_candidates}"
     for candidate in detection.candidates:
         if (candidate.i, candidate.j) not in tried:
@@ -273,6 +276,18 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
              "verification %.1f s", config.loops.mode, len(detection.candidates), len(edges), len(chosen),
              rejections, timings["detection"], timings["verification"])
     return edges, report
+
+
+def verification_budget(vcfg, tracking_s: float) -> float:
+    """Seconds of verification a mode may spend: the larger of ``verify.budget_s`` and
+    ``verify.budget_fraction`` of the tracking stage's time (0: no limit)."""
+    if not vcfg.budget_s:
+        return 0.0
+    return max(vcfg.budget_s, vcfg.budget_fraction * max(tracking_s, 0.0))
+
+
+def _budget_rule(vcfg) -> str:
+    return f"verify.budget_s={vcfg.budget_s:g}, verify.budget_fraction={vcfg.budget_fraction:g} of the tracking time"
 
 
 def _edge_errors(edges: list[LoopEdge], tracking: TrackingOutput, dataset: RGBDDataset

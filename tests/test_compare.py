@@ -321,10 +321,19 @@ def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
     with caplog.at_level("WARNING", logger="slam"):
         _, report = find_loops(keyframes, object(), verifier, config, False, {})
     assert verifier.asked == [(0, 100), (3, 103), (1, 101)]
-    assert report["tried"] == 3 and "verify.budget_s=2.5 s spent after 3 of 5" in caplog.text
+    assert report["tried"] == 3 and report["budget_s"] == 2.5
+    assert "budget of 2.5 s (verify.budget_s=2.5, verify.budget_fraction=0.25 of the tracking time) " \
+           "spent after 3 of 5" in caplog.text
     fates = {(c.i, c.j): (fate, why) for c, fate, why in report["rows"]}
-    assert fates[(2, 102)] == ("not verified", "verify.budget_s=2.5 spent")
+    assert fates[(2, 102)] == ("not verified", "budget of 2.5 s spent")
     assert fates[(4, 104)][0] == "not verified"
+    # A longer tracking stage gives a larger budget: a quarter of 14 s is 3.5 s, four pairs start.
+    verifier = _TimedVerifier(costs)
+    _, report = find_loops(keyframes, object(), verifier, config, False, {"tracking": 14.0})
+    assert report["budget_s"] == 3.5 and verifier.asked == [(0, 100), (3, 103), (1, 101), (2, 102)]
+    # ... and a short one leaves budget_s.
+    _, report = find_loops(keyframes, object(), _TimedVerifier(costs), config, False, {"tracking": 4.0})
+    assert report["budget_s"] == 2.5 and report["tried"] == 3
     # Score order, and no time limit: everything, best first.
     verifier = _TimedVerifier(costs)
     config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=0", "verify.order=score"])
