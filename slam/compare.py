@@ -51,6 +51,7 @@ from slam.pipeline import (
     attach_run_log,
     close_loops_and_map,
     describe,
+    keyframe_features,
     new_verifier,
     prepare,
     track,
@@ -93,18 +94,21 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     handler = attach_run_log(out_dir / "run.log")
+    features = None
     try:
         prepare(config)
         log.info("slam-app %s compare: %s (%d frames) modes %s -> %s", __version__, dataset.root, len(dataset),
                  ",".join(modes), out_dir)
         files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
         shared: dict[str, float] = {}
-        tracking = track(dataset, config, progress, shared)
+        if any(m != "none" for m in modes):
+            features = keyframe_features(config)
+        tracking = track(dataset, config, progress, shared, features)
         write_tum(Trajectory(tracking.timestamps, tracking.frame_poses), out_dir / "tracking.tum")
         files["tracking"] = out_dir / "tracking.tum"
         descriptors = None
-        if any(m != "none" for m in modes):
-            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared)
+        if features is not None:
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared, features)
         verifier = new_verifier(tracking.keyframes, config, descriptors)
         gt = _loop_ground_truth(dataset, tracking, config)
 
@@ -134,6 +138,8 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         files["report"] = write_report(out_dir, dataset, tracking, rows, files, gt, _limits(config))
         return Comparison(out_dir, rows, table, files, runs)
     finally:
+        if features is not None:
+            features.close()
         logging.getLogger("slam").removeHandler(handler)
         handler.close()
 

@@ -107,8 +107,10 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         log.info("slam-app %s: %s (%d frames, %s layout) -> %s", __version__, dataset.root, len(dataset),
                  dataset.layout, out_dir)
         files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
+        features = None
         if tracking is None:
-            tracking = track(dataset, config, progress, timings)
+            features = keyframe_features(config) if config.loops.mode != "none" else None
+            tracking = track(dataset, config, progress, timings, features)
         else:
             if len(tracking.statuses) != len(dataset):
                 raise ValueError(f"the tracking given has {len(tracking.statuses)} frames, the dataset {len(dataset)}")
@@ -116,13 +118,15 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
         descriptors = None
         if config.loops.mode != "none":
-            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings)
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings, features)
         verifier = new_verifier(tracking.keyframes, config, descriptors)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings,
                                      last_mode=True)
         result.files = {**files, **result.files}
         return result
     finally:
+        if features is not None:
+            features.close()
         logging.getLogger("slam").removeHandler(handler)
         handler.close()
 
@@ -176,11 +180,23 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
 
 
 # -- stages -------------------------------------------------------------------------------------
-def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dict) -> TrackingOutput:
-    """Track ``dataset`` (at least 2 frames, else SlamError); its time goes to timings['tracking']."""
+def keyframe_features(config: SlamConfig):
+    """A :class:`slam.frontend.descriptors.KeyframeFeatures` for :func:`track` to fill and
+    :func:`describe` to read: the description's RootSIFT extracted on the second core while tracking
+    runs. The caller closes it."""
+    from slam.frontend.descriptors import KeyframeFeatures
+
+    return KeyframeFeatures(config.descriptors.max_features)
+
+
+def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dict,
+          features=None) -> TrackingOutput:
+    """Track ``dataset`` (at least 2 frames, else SlamError); its time goes to timings['tracking'].
+    ``features`` (from :func:`keyframe_features`) is given every keyframe as it is made."""
     if len(dataset) < 2:
         raise SlamError(f"{dataset.root}: {len(dataset)} frame(s) selected; tracking needs at least 2")
-    tracking = track_dataset(dataset, config.tracking, progress=progress, prefetch=config.dataset.prefetch)
+    tracking = track_dataset(dataset, config.tracking, progress=progress, prefetch=config.dataset.prefetch,
+                             on_keyframe=None if features is None else features.submit)
     timings["tracking"] = tracking.seconds
     log.info(
         "tracked %d frames in %.1f s (%.1f frames/s): %d keyframes, %d references, %d segment(s), "
@@ -193,14 +209,17 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
     return tracking
 
 
-def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict):
-    """Global/local descriptors of the keyframes (None below 3 keyframes: nothing to close)."""
+def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict,
+             features=None):
+    """Global/local descriptors of the keyframes (None below 3 keyframes: nothing to close),
+    with the RootSIFT ``features`` extracted while tracking where given."""
     if len(keyframes) < 3:
         return None
     from slam.frontend.descriptors import describe_keyframes
 
     start = time.perf_counter()
-    descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=cache_dir, progress=progress)
+    descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=cache_dir, progress=progress,
+                                     precomputed=features)
     timings["description"] = time.perf_counter() - start
     return descriptors
 

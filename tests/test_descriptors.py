@@ -183,6 +183,35 @@ def test_frames_close_in_time_are_more_similar_than_far_ones_and_other_rooms(vla
     assert np.mean(neighbours > other_room.max(axis=1)[: n - 1]) > 0.8
 
 
+def test_rootsift_extracted_while_tracking_is_what_description_would_extract(room, monkeypatch):
+    from slam.frontend.descriptors import KeyframeFeatures
+
+    keyframes = room["keyframes"][:8]
+    config = DescriptorConfig(vocabulary_size=16, bow_vocabulary_size=50, max_features=300, vocabulary_samples=3000)
+    later = describe_keyframes(keyframes, config)
+    features = KeyframeFeatures(config.max_features)
+    for kf in keyframes[:6]:  # as the tracker makes them; the last two were never submitted
+        features.submit(kf)
+    calls = []
+    original = descriptors_module.extract
+    monkeypatch.setattr(descriptors_module, "extract", lambda *a, **k: calls.append(1) or original(*a, **k))
+    try:
+        during = describe_keyframes(keyframes, config, precomputed=features)
+    finally:
+        features.close()
+    assert len(calls) == 2  # only the two not submitted were extracted by the description itself
+    for a, b in zip(later.local_descriptors, during.local_descriptors):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(later.global_descriptors, during.global_descriptors)
+    # Features extracted with another cap are not taken.
+    other = KeyframeFeatures(100)
+    other.submit(keyframes[0])
+    calls.clear()
+    describe_keyframes(keyframes, config, precomputed=other)
+    other.close()
+    assert len(calls) == len(keyframes)
+
+
 def test_vlad_is_deterministic_for_a_seed(room):
     keyframes = room["keyframes"][:8]
     config = DescriptorConfig(vocabulary_size=16, bow_vocabulary_size=50, max_features=300, vocabulary_samples=3000)

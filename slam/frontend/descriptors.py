@@ -399,13 +399,15 @@ def describe_keyframes(
     config: DescriptorConfig,
     cache_dir: Path | None = None,
     progress: bool = False,
+    precomputed: Optional[KeyframeFeatures] = None,
 ) -> KeyframeDescriptors:
     """Describe keyframes for loop detection (see the module docstring).
 
     keyframes: their ``rgb`` (HxWx3 uint8 RGB) is what is described, ``id`` and ``timestamp``
     identify them; config: the descriptor settings; cache_dir: if given, results are read from
     / written to ``descriptors-<key>.npz`` (and local features to ``features-<key>.npz``)
-    there; progress: show tqdm progress bars.
+    there; progress: show tqdm progress bars; precomputed: RootSIFT already extracted while
+    tracking (:class:`KeyframeFeatures`), used where the cache has none.
 
     Raises SlamError with what to do when there are no keyframes, too few local features to
     fit a vocabulary, a vocabulary file that does not fit the config, or (cnn-gem) no usable
@@ -425,7 +427,7 @@ def describe_keyframes(
         _log_cache_miss(Path(cache_dir), "descriptors", config, fingerprint)
 
     start = time.perf_counter()
-    keypoints, local = _local_features(keyframes, config, fingerprint, cache_dir, progress)
+    keypoints, local = _local_features(keyframes, config, fingerprint, cache_dir, progress, precomputed)
     vlad = _vlad_vocabulary(local, config)
     bag = _bag_of_words(local, config) if config.method == "bow" else None
     described = _Described(keyframes, local, vlad, bag, config, progress)
@@ -470,10 +472,43 @@ def _check_inputs(config: DescriptorConfig) -> None:
             )
 
 
+class KeyframeFeatures:
+    """RootSIFT of keyframes extracted on a worker thread as the tracker makes them, so that the
+    description stage finds them done: tracking leaves most of the second core idle (~1.3 cores
+    busy) and OpenCV releases the GIL while it detects. The same features as extracted later
+    (``extract`` is deterministic for an image). ``submit`` takes each new keyframe; ``get``
+    waits for one's result (None for a keyframe never submitted); ``close`` drops the rest."""
+
+    def __init__(self, max_features: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.max_features = max_features
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift")
+        self._futures: dict = {}
+
+    def submit(self, keyframe: Keyframe) -> None:
+        self._futures[keyframe.id] = self._pool.submit(extract, keyframe.rgb, "rootsift",
+                                                       max_features=self.max_features)
+
+    def get(self, keyframe: Keyframe) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        future = self._futures.pop(keyframe.id, None)
+        return None if future is None else future.result()
+
+    def close(self) -> None:
+        for future in self._futures.values():
+            future.cancel()
+        self._futures.clear()
+        self._pool.shutdown(wait=True)
+
+
 def _local_features(keyframes: Sequence[Keyframe], config: DescriptorConfig, fingerprint: str,
-                    cache_dir: Optional[Path], progress: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """RootSIFT of every keyframe, cached apart from the rest so that configs differing only
-    in the global method or vocabularies share them."""
+                    cache_dir: Optional[Path], progress: bool,
+                    precomputed: Optional[KeyframeFeatures] = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """RootSIFT of every keyframe (taken from ``precomputed`` where it has them, with the same
+    ``max_features``), cached apart from the rest so that configs differing only in the global
+    method or vocabularies share them."""
+    if precomputed is not None and precomputed.max_features != config.max_features:
+        precomputed = None
     key = _digest({"format": CACHE_FORMAT, "opencv": cv2.__version__, "kind": "rootsift",
                    "max_features": config.max_features, "keyframes": fingerprint})
     cache = None if cache_dir is None else Path(cache_dir) / f"features-{key[:20]}.npz"
@@ -487,7 +522,8 @@ def _local_features(keyframes: Sequence[Keyframe], config: DescriptorConfig, fin
             log.warning("local-feature cache %s is unreadable (%s); extracting anew", cache, exc)
     keypoints, local = [], []
     for kf in tqdm(keyframes, desc="RootSIFT", unit="kf", disable=not progress):
-        uv, desc = extract(kf.rgb, "rootsift", max_features=config.max_features)
+        done = precomputed.get(kf) if precomputed is not None else None
+        uv, desc = done if done is not None else extract(kf.rgb, "rootsift", max_features=config.max_features)
         keypoints.append(uv)
         local.append(desc)
     empty = [kf.id for kf, x in zip(keyframes, local) if len(x) == 0]

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -698,9 +698,11 @@ def keyframe_information(source: Keyframe, target: Keyframe, T_target_source: np
     return info
 
 
-def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefetch: int = 8) -> TrackingOutput:
+def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefetch: int = 8,
+                  on_keyframe: Optional[Callable[[Keyframe], None]] = None) -> TrackingOutput:
     """Track every frame of ``dataset`` (the RGBDDataset contract) and link its keyframes,
-    with ``prefetch`` frames decoded ahead on a second thread (0: none)."""
+    with ``prefetch`` frames decoded ahead on a second thread (0: none); ``on_keyframe`` is
+    called with every new keyframe as it is made."""
     import time
 
     from tqdm import tqdm
@@ -720,6 +722,8 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefe
             statuses.append(step.status)
             if step.keyframe is not None:
                 keyframes.append(step.keyframe)
+                if on_keyframe is not None:
+                    on_keyframe(step.keyframe)
             frame_keyframe[k] = keyframes[-1].id if keyframes else -1
     links = []
     for a, b in zip(keyframes, keyframes[1:]):
