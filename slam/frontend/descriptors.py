@@ -483,7 +483,7 @@ class KeyframeFeatures:
         from concurrent.futures import ThreadPoolExecutor
 
         self.max_features = max_features
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift")
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift", initializer=_yield_to_others)
         self._futures: dict = {}
 
     def submit(self, keyframe: Keyframe) -> None:
@@ -499,6 +499,17 @@ class KeyframeFeatures:
             future.cancel()
         self._futures.clear()
         self._pool.shutdown(wait=True)
+
+
+def _yield_to_others() -> None:
+    """Lower the calling thread's scheduling priority (Linux: nice is per thread), so that work
+    done on the side never takes a core from the tracker or the frame decoder."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 10)
+    except (AttributeError, OSError, PermissionError):
+        pass
 
 
 def _local_features(keyframes: Sequence[Keyframe], config: DescriptorConfig, fingerprint: str,
