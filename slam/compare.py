@@ -131,6 +131,11 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
             rows[mode] = _row(result, metrics.get(mode), gt, tracking)
             files["comparison"] = atomic_write_text(out_dir / "comparison.json", json.dumps(rows, indent=2))
 
+        if gt is not None:
+            for mode, counts in kept_only_by(runs, gt).items():
+                for label, n in counts.items():
+                    rows[mode]["edges_by_view_angle"][label]["kept_only_here"] = n
+            files["comparison"] = atomic_write_text(out_dir / "comparison.json", json.dumps(rows, indent=2))
         table = format_comparison(rows)
         files.update(_plots(out_dir, dataset, tracking, runs, metrics, gt))
         files["table"] = atomic_write_text(out_dir / "comparison.md", _markdown(dataset, tracking, rows, table, gt,
@@ -211,6 +216,28 @@ def edges_by_view_angle(result: RunResult, gt) -> dict[str, dict[str, int]]:
     return {label: {"true": int((mask & true).sum()), "false": int((mask & ~true).sum()),
                     "kept_true": int((mask & true & kept).sum())}
             for label, mask in bin_masks(angles, gt.config.angle_bins).items()}
+
+
+def kept_only_by(runs: dict[str, RunResult], gt, radius: int = 2) -> dict[str, dict[str, int]]:
+    """Per mode and view-angle bin: its true kept loop edges that no other mode closed, i.e. with
+    no true kept edge of another mode whose two keyframes are both within ``radius`` keyframes of
+    this one's (the same place, give or take a keyframe). What a mode alone brings."""
+    kept = {}
+    for mode, result in runs.items():
+        kept[mode] = [e for e in result.loop_edges if (e.i, e.j) in result.kept_loops and _edge_is_true(result, e)
+                      and gt.knows(e.i) and gt.knows(e.j)]
+
+    def near(a, b) -> bool:
+        (a0, a1), (b0, b1) = sorted((a.i, a.j)), sorted((b.i, b.j))
+        return abs(a0 - b0) <= radius and abs(a1 - b1) <= radius
+
+    counts = {}
+    for mode, edges in kept.items():
+        others = [e for other, es in kept.items() if other != mode for e in es]
+        alone = [e for e in edges if not any(near(e, o) for o in others)]
+        angles = np.array([gt.angle(e.i, e.j) for e in alone], dtype=np.float64)
+        counts[mode] = {label: int(mask.sum()) for label, mask in bin_masks(angles, gt.config.angle_bins).items()}
+    return counts
 
 
 def _edge_is_true(result: RunResult, edge) -> bool:
@@ -415,14 +442,18 @@ def write_report(out_dir: Path, dataset: RGBDDataset, tracking, rows: dict, file
     bins = next((list(r["edges_by_view_angle"]) for r in rows.values() if r.get("edges_by_view_angle")), None)
     if bins:
         def cell(counts):
-            return f"{counts['true']} / {counts['false']} / {counts['kept_true']}"
+            alone = counts.get("kept_only_here")
+            return (f"{counts['true']} / {counts['false']} / {counts['kept_true']}"
+                    + ("" if alone is None else f" ({alone} by this mode only)"))
         angle_rows = "".join(
             f"<tr><td>{html.escape(mode)}</td>"
             + "".join(f"<td>{cell(r['edges_by_view_angle'][b])}</td>" for b in bins) + "</tr>"
             for mode, r in rows.items() if r.get("edges_by_view_angle"))
         angle_table = ("<h2>Verified loop edges by view angle</h2>\n<p>Per bin of the ground-truth angle between "
                        "the two keyframes' viewing directions: true / false verified edges / true ones kept by the "
-                       "optimiser. 90-180&deg; are places revisited from another, even the opposite, direction.</p>\n"
+                       "optimiser, and in brackets how many of those no other mode closed (no kept true edge of "
+                       "another mode within 2 keyframes at both ends). 90-180&deg; are places revisited from "
+                       "another, even the opposite, direction.</p>\n"
                        "<table id=\"angles\"><tr><th>mode</th>"
                        + "".join(f"<th>{html.escape(b)}&deg;</th>" for b in bins) + f"</tr>{angle_rows}</table>")
     stage_rows = "".join(

@@ -105,6 +105,10 @@ def test_report_and_pictures(comparison):
     for mode in MODES:
         assert f"<td>{mode}</td>" in page
     assert 'id="angles"' in page and "90-180&deg;" in page  # verified edges by view angle
+    assert "by this mode only)" in page
+    for mode, row in json.loads((out / "comparison.json").read_text()).items():
+        for label, counts in row["edges_by_view_angle"].items():
+            assert 0 <= counts["kept_only_here"] <= counts["kept_true"], (mode, label)
     table = (out / "comparison.md").read_text()
     assert "| retrieval |" in table and "ATE RMSE" in table
 
@@ -117,6 +121,30 @@ def test_verification_is_shared_and_charged_per_mode(comparison):
         tried = data[mode]["verified"] + sum(data[mode]["rejections"].values())
         assert tried >= 1, mode  # with NEAR both modes have candidates to verify
         assert data[mode]["stage_s"]["verification"] > 0.05
+
+
+def test_kept_only_by_counts_the_places_no_other_mode_closed():
+    from types import SimpleNamespace
+
+    from slam.compare import kept_only_by
+    from slam.config import LoopEvalConfig
+
+    def run(edges, false=()):
+        loop_edges = [SimpleNamespace(i=i, j=j) for i, j in edges]
+        return SimpleNamespace(loop_edges=loop_edges, kept_loops={(i, j) for i, j in edges},
+                               edge_errors={(i, j): (0.0, 0.0) for i, j in edges}, false_loops=set(false))
+
+    angle = {(10, 50): 170.0, (11, 51): 170.0, (20, 80): 10.0, (30, 90): 120.0, (40, 95): 150.0}
+    gt = SimpleNamespace(knows=lambda k: True, angle=lambda i, j: angle[(i, j)],
+                         config=SimpleNamespace(angle_bins=LoopEvalConfig().angle_bins))
+    runs = {
+        "retrieval": run([(11, 51), (20, 80)]),
+        # (10, 50) is retrieval's (11, 51) give or take a keyframe; (40, 95) is a false edge
+        "hierarchical": run([(10, 50), (20, 80), (30, 90), (40, 95)], false=[(40, 95)]),
+    }
+    counts = kept_only_by(runs, gt)
+    assert sum(counts["retrieval"].values()) == 0
+    assert counts["hierarchical"]["90-180"] == 1 and sum(counts["hierarchical"].values()) == 1
 
 
 def test_parse_modes_refuses_bad_lists():
