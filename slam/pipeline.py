@@ -102,12 +102,12 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
     out_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     handler = attach_run_log(out_dir / "run.log")
+    features = None  # the RootSIFT worker, while there is one
     try:
         prepare(config)
         log.info("slam-app %s: %s (%d frames, %s layout) -> %s", __version__, dataset.root, len(dataset),
                  dataset.layout, out_dir)
         files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
-        features = None
         if tracking is None:
             features = keyframe_features(config) if config.loops.mode != "none" else None
             tracking = track(dataset, config, progress, timings, features)
