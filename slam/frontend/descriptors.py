@@ -474,8 +474,9 @@ def _check_inputs(config: DescriptorConfig) -> None:
 
 class KeyframeFeatures:
     """RootSIFT of keyframes extracted on a worker thread as the tracker makes them, so that the
-    description stage finds them done: tracking leaves most of the second core idle (~1.3 cores
-    busy) and OpenCV releases the GIL while it detects. The same features as extracted later
+    description stage finds them done: tracking leaves part of the second core idle (127 % CPU on
+    the demo's frames; less is left where the decoder has large PNGs) and OpenCV releases the GIL
+    while it detects. The same features as extracted later
     (``extract`` is deterministic for an image). ``submit`` takes each new keyframe; ``get``
     waits for one's result (None for a keyframe never submitted); ``close`` drops the rest."""
 
@@ -503,7 +504,8 @@ class KeyframeFeatures:
 
 def _yield_to_others() -> None:
     """Lower the calling thread's scheduling priority (Linux: nice is per thread), so that work
-    done on the side never takes a core from the tracker or the frame decoder."""
+    done on the side yields the cores to the tracker and the frame decoder (on tum_fr1_rpy,
+    without it, tracking was 1-2 s slower)."""
     import os
 
     try:
