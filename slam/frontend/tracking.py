@@ -76,6 +76,7 @@ class _FeatureFrame:
     depth: np.ndarray
     corners: Optional[np.ndarray] = None  # (N, 2) start points of the optical flow
     sift: Optional[tuple[np.ndarray, Optional[np.ndarray]]] = None  # (uv (N, 2), descriptors), lazily
+    anchor_flow: Optional[tuple[np.ndarray, np.ndarray]] = None  # the anchor's tracks followed here: (uv, found)
 
 
 @dataclass
@@ -536,15 +537,11 @@ class Tracker:
     def _anchored_pose(self, current: Optional[_FeatureFrame]) -> Optional[np.ndarray]:
         """T_world_cam of the current frame from PnP of the anchor's points, seen where the flow
         takes its tracks; the surviving inlier tracks become the anchor if the frame is kept."""
-        anchor, previous = self._anchor, self._previous
-        if anchor is None or current is None or previous is None:
+        anchor = self._anchor
+        if anchor is None or current is None or current.anchor_flow is None:
             return None
-        end, found, _ = cv2.calcOpticalFlowPyrLK(
-            previous.gray, current.gray, anchor.uv.reshape(-1, 1, 2), None, winSize=(21, 21), maxLevel=3,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
-        )
-        found = found.reshape(-1).astype(bool)
-        points, uv = anchor.points[found], end.reshape(-1, 2)[found].astype(np.float64)
+        end, found = current.anchor_flow  # followed by _flow, with the previous frame's corners
+        points, uv = anchor.points[found], end[found].astype(np.float64)
         T_cur_anchor, inl = self._solve_pnp(points, uv)
         if T_cur_anchor is None:
             return None
@@ -553,16 +550,25 @@ class Tracker:
 
     def _flow(self, previous: _FeatureFrame, current: _FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (previous, current) of the previous frame's corners followed by pyramidal
-        Lucas-Kanade flow."""
-        if len(previous.corners) == 0:
+        Lucas-Kanade flow. The anchor's tracks (guess_anchor) are followed in the same call (the
+        flow of each point is independent of the others; the image pyramids are built once) and
+        left in ``current.anchor_flow``."""
+        anchor = self._anchor if self.config.guess_anchor else None
+        n = len(previous.corners)
+        start = previous.corners.astype(np.float32).reshape(-1, 2)
+        if anchor is not None:
+            start = np.concatenate([start, anchor.uv.reshape(-1, 2)])
+        if len(start) == 0:
             return np.zeros((0, 2)), np.zeros((0, 2))
-        start = previous.corners.astype(np.float32).reshape(-1, 1, 2)
         end, found, _ = cv2.calcOpticalFlowPyrLK(
-            previous.gray, current.gray, start, None, winSize=(21, 21), maxLevel=3,
+            previous.gray, current.gray, start.reshape(-1, 1, 2), None, winSize=(21, 21), maxLevel=3,
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
         )
-        found = found.reshape(-1).astype(bool)
-        return previous.corners[found].astype(np.float64), end.reshape(-1, 2)[found].astype(np.float64)
+        end, found = end.reshape(-1, 2), found.reshape(-1).astype(bool)
+        if anchor is not None:
+            current.anchor_flow = (end[n:], found[n:])
+        end, found = end[:n], found[:n]
+        return previous.corners[found].astype(np.float64), end[found].astype(np.float64)
 
     def _sift_matches(self, previous: _FeatureFrame, current: _FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (previous, current) of ratio-test SIFT matches."""
