@@ -222,10 +222,8 @@ def kept_only_by(runs: dict[str, RunResult], gt, radius: int = 2) -> dict[str, d
     """Per mode and view-angle bin: its true kept loop edges that no other mode closed, i.e. with
     no true kept edge of another mode whose two keyframes are both within ``radius`` keyframes of
     this one's (the same place, give or take a keyframe). What a mode alone brings."""
-    kept = {}
-    for mode, result in runs.items():
-        kept[mode] = [e for e in result.loop_edges if (e.i, e.j) in result.kept_loops and _edge_is_true(result, e)
-                      and gt.knows(e.i) and gt.knows(e.j)]
+    kept = {mode: [e for e in result.loop_edges if (e.i, e.j) in result.kept_loops and _edge_is_true(result, e)]
+            for mode, result in runs.items()}  # judged true: both keyframes have ground truth
 
     def near(a, b) -> bool:
         (a0, a1), (b0, b1) = sorted((a.i, a.j)), sorted((b.i, b.j))

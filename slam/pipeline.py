@@ -302,7 +302,7 @@ def verification_budget(vcfg, tracking_s: float) -> float:
     ``verify.budget_fraction`` of the tracking stage's time (0: no limit)."""
     if not vcfg.budget_s:
         return 0.0
-    return max(vcfg.budget_s, vcfg.budget_fraction * max(tracking_s, 0.0))
+    return max(vcfg.budget_s, vcfg.budget_fraction * tracking_s)
 
 
 def _budget_rule(vcfg) -> str:
