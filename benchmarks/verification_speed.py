@@ -4,9 +4,11 @@ The reference, measured first in the same run: Open3D's tensor frame-to-frame po
 RGB-D odometry, 640x480, default iterations, over the tum_fr1_rpy frames preloaded (the
 realtime benchmark's). Then per dataset: the SLAM is tracked (cached with --cache), the
 keyframes described, the hierarchical candidates detected, and *every* candidate verified by a
-fresh Verifier (no time budget, no cache from another mode), in the pipeline's order. Printed
+fresh Verifier (no time budget, no cache from another mode), in the pipeline's order, on
+``verify.workers`` threads as the pipeline does (``--set verify.workers=1``: one). Printed
 per dataset: candidates, edges, the verifier's own time per candidate (matching, PnP, dense
-ICP and the ASIFT fallback's features, amortised over all candidates), the same with the
+ICP and the ASIFT fallback's features, amortised over all candidates: a share of the wall
+clock on several threads), the same with the
 RootSIFT extraction of the keyframes involved charged too (the description stage computes it
 for loop detection anyway; it is counted here so that nothing is free), and both as multiples
 of the reference frame time. Target: <= 2 frame times. Nothing is asserted.
@@ -67,7 +69,7 @@ def main() -> None:
         chosen = select_for_verification(detection.candidates, len(detection.candidates), 0, config.verify.order)
         verifier = new_verifier(tracking.keyframes, config, descriptors)
         start = time.perf_counter()
-        results = [verifier.verify(c) for c in chosen]
+        results = [r for _, r in verifier.verify_queue(chosen, 0.0, config.verify.workers)]
         wall = time.perf_counter() - start
         n = max(len(chosen), 1)
         own = verifier.cost([(c.i, c.j) for c in chosen])
@@ -85,7 +87,8 @@ def main() -> None:
     print()
     print(format_table(["dataset", "keyframes", "candidates", "edges", "asift pairs / keyframes", "wall (s)",
                         "ms / candidate", "x frame", "ms / cand. + RootSIFT", "x frame"], rows))
-    print(f"\nreference frame time {frame_ms:.1f} ms ({reference:.1f} frames/s); target <= 2 frame times")
+    print(f"\nreference frame time {frame_ms:.1f} ms ({reference:.1f} frames/s); target <= 2 frame times; "
+          f"verify.workers={config.verify.workers}")
 
 
 if __name__ == "__main__":

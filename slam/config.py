@@ -523,7 +523,8 @@ class VerifyConfig(_Closed):
     budget_s: float = Field(
         10.0, ge=0,
         description="seconds of verification per loop mode at least (each pair charged what it cost when "
-                    "verified, features included); the budget is the larger of this and budget_fraction of "
+                    "verified, features included: with several `workers`, its thread's time / workers, its "
+                    "share of the wall clock); the budget is the larger of this and budget_fraction of "
                     "the tracking stage's time, so that it grows with the recording and stays a minor part of "
                     "a run. Candidates are verified in `order` until it is spent, the rest are listed in "
                     "loops.csv as not verified and the log says so. 0 = no time limit. Where the budget binds, "
@@ -537,6 +538,15 @@ class VerifyConfig(_Closed):
     )
     max_candidates: int = Field(
         0, ge=0, description="verify at most this many candidates (0 = no count limit, only budget_s)"
+    )
+    workers: int = Field(
+        2, ge=1, le=64,
+        description="threads verifying candidates at once, each with one OpenCV and one BLAS thread (most of "
+                    "the work is OpenCV's ASIFT and BLAS matching, which run beside each other; Open3D's ICP "
+                    "takes turns). Every pair's result is the same on any count; the budget charges each pair "
+                    "its share of the wall clock (its thread's seconds / workers), so the same budget verifies "
+                    "more candidates: 120 of the demo's in 8.1 s on 2 threads against 11.9 s on 1. 1: one "
+                    "after another in the calling thread",
     )
     suppression_radius: int = Field(
         0, ge=0,

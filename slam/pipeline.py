@@ -261,19 +261,16 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     rejections: dict[str, int] = {}
     budget = verification_budget(vcfg, timings.get("tracking", 0.0))
     report["budget_s"] = budget
-    chosen, charged = [], 0.0  # the candidates tried, and what they cost
-    bar = tqdm(queue, desc="verification", unit="candidate", disable=not progress)
-    for candidate in bar:
-        if budget and charged >= budget:
-            bar.close()
-            log.warning("loops (%s): verification budget of %.1f s (%s) spent after %d of %d candidates; "
-                        "the rest are not verified (raise verify.budget_s, or 0 for no limit)",
-                        config.loops.mode, budget, _budget_rule(vcfg), len(chosen), len(queue))
-            break
-        chosen.append(candidate)
-        result = verifier.verify(candidate)
-        if budget:
-            charged = verifier.cost([(c.i, c.j) for c in chosen])
+    start = time.perf_counter()
+    with tqdm(total=len(queue), desc="verification", unit="candidate", disable=not progress) as bar:
+        tried = verifier.verify_queue(queue, budget, vcfg.workers, on_done=bar.update)
+    wall = time.perf_counter() - start
+    chosen = [candidate for candidate, _ in tried]
+    if len(chosen) < len(queue):
+        log.warning("loops (%s): verification budget of %.1f s (%s) spent after %d of %d candidates; "
+                    "the rest are not verified (raise verify.budget_s, or 0 for no limit)",
+                    config.loops.mode, budget, _budget_rule(vcfg), len(chosen), len(queue))
+    for candidate, result in tried:
         if isinstance(result, LoopEdge):
             edges.append(result)
             report["rows"].append((candidate, "verified", ""))
@@ -281,19 +278,21 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
             gate = result.reason.split(":")[0]
             rejections[gate] = rejections.get(gate, 0) + 1
             report["rows"].append((candidate, "rejected", result.reason))
-    tried = {(c.i, c.j) for c in chosen}
+    tried_pairs = {(c.i, c.j) for c in chosen}
     limit = f"budget of {budget:.1f} s spent" if len(chosen) < len(queue) else \
         f"beyond verify.max_candidates={vcfg.max_candidates}"
     for candidate in detection.candidates:
-        if (candidate.i, candidate.j) not in tried:
+        if (candidate.i, candidate.j) not in tried_pairs:
             report["rows"].append((candidate, "not verified", limit))
     report["verified"] = len(edges)
     report["tried"] = len(chosen)
     report["rejections"] = rejections
     timings["verification"] = verifier.cost([(c.i, c.j) for c in chosen])
+    report["verification_wall_s"] = wall
     log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s); detection %.1f s, "
-             "verification %.1f s", config.loops.mode, len(detection.candidates), len(edges), len(chosen),
-             rejections, timings["detection"], timings["verification"])
+             "verification %.1f s (%.1f s wall on %d thread(s))", config.loops.mode, len(detection.candidates),
+             len(edges), len(chosen), rejections, timings["detection"], timings["verification"], wall,
+             vcfg.workers)
     return edges, report
 
 

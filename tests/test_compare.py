@@ -310,21 +310,30 @@ def test_per_link_order_spreads_the_budget_over_sequence_links():
     assert select_for_verification(plain, 3, 0, "per_link") == plain[:3]
 
 
-class _TimedVerifier:
-    """Stands in for the Verifier: every pair costs ``seconds`` (as recorded, not slept) and
-    is rejected; ``cost`` charges what the pairs cost, like the Verifier's."""
+def _timed_verifier(seconds: dict):
+    """Stands in for the Verifier (its verify_queue, on any number of threads): every pair
+    costs ``seconds`` (as recorded, not slept) and is rejected; ``cost`` charges what the pairs
+    cost, like the Verifier's."""
+    import threading
 
-    def __init__(self, seconds: dict):
-        self.seconds, self.asked = seconds, []
+    from slam.config import VerifyConfig
+    from slam.frontend.verify import Verifier
+    from slam.types import Rejection
 
-    def verify(self, candidate):
-        from slam.types import Rejection
+    class Timed(Verifier):
+        def verify(self, candidate):
+            with lock:
+                self.asked.append((candidate.i, candidate.j))
+            return Rejection(candidate.i, candidate.j, "matches: 0 < 25", {})
 
-        self.asked.append((candidate.i, candidate.j))
-        return Rejection(candidate.i, candidate.j, "matches: 0 < 25", {})
+        def cost(self, pairs):
+            return sum(seconds[tuple(p)] for p in pairs)
 
-    def cost(self, pairs):
-        return sum(self.seconds[tuple(p)] for p in pairs)
+    lock = threading.Lock()
+    verifier = Timed([], VerifyConfig())
+    verifier.asked = []
+    return verifier
+
 
 
 def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
@@ -344,8 +353,8 @@ def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
     costs = {(c.i, c.j): 1.0 for c in candidates}
     # 2.5 s of budget at 1 s a pair: three pairs start (the third ends past the budget), in
     # per-link order a, b, a; the other two are listed as not verified, and the log says why.
-    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=2.5"])
-    verifier = _TimedVerifier(costs)
+    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=2.5", "verify.workers=1"])
+    verifier = _timed_verifier(costs)
     with caplog.at_level("WARNING", logger="slam"):
         _, report = find_loops(keyframes, object(), verifier, config, False, {})
     assert verifier.asked == [(0, 100), (3, 103), (1, 101)]
@@ -356,17 +365,28 @@ def test_time_budget_stops_verification_in_per_link_order(monkeypatch, caplog):
     assert fates[(2, 102)] == ("not verified", "budget of 2.5 s spent")
     assert fates[(4, 104)][0] == "not verified"
     # A longer tracking stage gives a larger budget: a quarter of 14 s is 3.5 s, four pairs start.
-    verifier = _TimedVerifier(costs)
+    verifier = _timed_verifier(costs)
     _, report = find_loops(keyframes, object(), verifier, config, False, {"tracking": 14.0})
     assert report["budget_s"] == 3.5 and verifier.asked == [(0, 100), (3, 103), (1, 101), (2, 102)]
     # ... and a short one leaves budget_s.
-    _, report = find_loops(keyframes, object(), _TimedVerifier(costs), config, False, {"tracking": 4.0})
+    _, report = find_loops(keyframes, object(), _timed_verifier(costs), config, False, {"tracking": 4.0})
     assert report["budget_s"] == 2.5 and report["tried"] == 3
     # Score order, and no time limit: everything, best first.
-    verifier = _TimedVerifier(costs)
-    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=0", "verify.order=score"])
+    verifier = _timed_verifier(costs)
+    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=0", "verify.order=score",
+                                "verify.workers=1"])
     _, report = find_loops(keyframes, object(), verifier, config, False, {})
     assert verifier.asked == [(c.i, c.j) for c in candidates] and report["tried"] == 5
+    # Two threads: a new pair starts while the pairs done have spent less than the budget, and
+    # the one under way when it runs out is finished (three or four start, as the threads
+    # interleave); the rows stay in per-link order whatever order they finished in.
+    config = load_config(None, ["loops.mode=hierarchical", "verify.budget_s=2.5", "verify.workers=2"])
+    order = [(0, 100), (3, 103), (1, 101), (2, 102)]
+    for _ in range(5):
+        verifier = _timed_verifier(costs)
+        _, report = find_loops(keyframes, object(), verifier, config, False, {})
+        assert report["tried"] in (3, 4) and sorted(verifier.asked) == sorted(order[:report["tried"]])
+        assert [(c.i, c.j) for c, fate, _ in report["rows"] if fate == "rejected"] == order[:report["tried"]]
 
 
 def test_report_opens_in_a_real_browser(comparison):

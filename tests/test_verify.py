@@ -183,3 +183,48 @@ def test_point_to_plane_conditioning_flags_a_single_wall():
     far = np.eye(4)
     far[:3, 3] = [0.0, 0.0, 10.0]
     assert point_to_plane_conditioning(corner, corner, k, far, 0.02) == 0.0  # no correspondence at all
+
+
+def test_two_threads_give_the_same_results_and_compute_each_keyframe_once(keyframes, monkeypatch):
+    """verify_queue on two threads: the same outcomes, bit for bit and in queue order, as one
+    after another; each keyframe's features extracted once although both threads need them."""
+    import open3d as o3d
+
+    import slam.frontend.verify as verify_module
+
+    # One Open3D thread, as a deterministic run holds it (slam.pipeline.prepare): its sums
+    # reorder on two threads.
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        _same_on_two_threads(keyframes, monkeypatch, verify_module)
+    finally:
+        o3d.utility.set_max_threads(threads)
+
+
+def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
+    queue = [LoopCandidate(0, 1, 0.9), LoopCandidate(0, 3, 0.8), LoopCandidate(1, 3, 0.7),
+             LoopCandidate(0, 2, 0.6), LoopCandidate(2, 3, 0.5)]
+    serial = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
+    calls: list = []
+    extract = verify_module.extract
+
+    def counted(rgb, **kwargs):
+        calls.append(kwargs["kind"])
+        return extract(rgb, **kwargs)
+
+    monkeypatch.setattr(verify_module, "extract", counted)
+    verifier = Verifier(keyframes, VerifyConfig())
+    parallel = verifier.verify_queue(queue, workers=2)
+    assert [c for c, _ in parallel] == queue and len(serial) == len(queue)
+    for (_, a), (_, b) in zip(serial, parallel):
+        assert type(a) is type(b)
+        if isinstance(a, LoopEdge):
+            assert np.array_equal(a.T_ij, b.T_ij) and np.array_equal(a.information, b.information)
+        else:
+            assert a.reason == b.reason
+    assert sum(isinstance(r, LoopEdge) for _, r in parallel) >= 2
+    assert calls.count("rootsift") == 4  # keyframes 0-3, once each
+    assert len(calls) == len(set(verifier._features)) and set(verifier.feature_seconds) == {0, 1, 2, 3}
+    # what was charged is a share of the wall clock: the pairs' and features' seconds / 2
+    assert verifier.cost([(c.i, c.j) for c in queue]) > 0

@@ -39,10 +39,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Optional, Union
+from typing import Any, Callable, Iterator, Optional, Sequence, Union
 
+import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -83,6 +87,9 @@ class Verifier:
     feature_seconds[keyframe id] and pair_seconds[(i, j)] record what the work cost when it was
     done (the fallback features are charged to their keyframe when first computed), so
     :meth:`cost` can charge a set of pairs what it would cost without the caches.
+
+    Thread-safe: :meth:`verify_queue` verifies on several threads at once. A keyframe's features
+    are computed by one thread while any other that needs them waits, and the time is charged once.
     """
 
     keyframes: list[Keyframe]
@@ -94,6 +101,10 @@ class Verifier:
     rejections: dict[str, int] = field(default_factory=dict)
     feature_seconds: dict[int, float] = field(default_factory=dict)
     pair_seconds: dict[tuple[int, int], float] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _computing: dict[tuple[str, int], threading.Event] = field(default_factory=dict, repr=False)
+    _thread: threading.local = field(default_factory=threading.local, repr=False)  # .feature_s: this thread's
+    _sharing: int = 1  # threads verifying at once, which share the wall clock
 
     def verify(self, candidate: LoopCandidate) -> Union[LoopEdge, Rejection]:
         """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection."""
@@ -102,22 +113,78 @@ class Verifier:
         if result is None:
             self.features(self.keyframes[i])
             self.features(self.keyframes[j])
-            spent = sum(self.feature_seconds.values())
+            in_features = getattr(self._thread, "feature_s", 0.0)
             start = time.perf_counter()
             result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
-            # fallback features computed inside were charged to their keyframes already
-            self.pair_seconds[(i, j)] = time.perf_counter() - start - (sum(self.feature_seconds.values()) - spent)
-            self._results[(i, j)] = result
+            # fallback features computed (or waited for) inside are charged to their keyframes
+            elapsed = time.perf_counter() - start - (getattr(self._thread, "feature_s", 0.0) - in_features)
+            seconds = elapsed / self._sharing
+            with self._lock:
+                self.pair_seconds[(i, j)] = seconds
+                self._results[(i, j)] = result
         elif isinstance(result, LoopEdge):
             result = dataclasses.replace(result, score=candidate.score)
         if isinstance(result, Rejection):
             gate = result.reason.split(":")[0]
-            self.rejections[gate] = self.rejections.get(gate, 0) + 1
+            with self._lock:
+                self.rejections[gate] = self.rejections.get(gate, 0) + 1
         return result
+
+    def verify_queue(self, queue: Sequence[LoopCandidate], budget_s: float = 0.0, workers: int = 1,
+                     on_done: Optional[Callable[[], None]] = None
+                     ) -> list[tuple[LoopCandidate, Union[LoopEdge, Rejection]]]:
+        """Verify ``queue`` in its order on ``workers`` threads until :meth:`cost` of the pairs
+        done reaches ``budget_s`` (0: no limit); the ones under way then are finished. Returns
+        (candidate, result) for every candidate tried, in queue order, so that the same
+        candidates give the same list on any number of workers. ``on_done`` is called after each."""
+        tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
+        done: list[tuple[int, int]] = []
+
+        def finish(k: int, candidate: LoopCandidate, result) -> None:
+            tried[k] = (candidate, result)
+            done.append((candidate.i, candidate.j))
+            if on_done is not None:
+                on_done()
+
+        def spent() -> bool:
+            return bool(budget_s) and self.cost(done) >= budget_s
+
+        if workers <= 1:
+            for k, candidate in enumerate(queue):
+                if spent():
+                    break
+                finish(k, candidate, self.verify(candidate))
+        else:
+            upcoming = iter(enumerate(queue))
+            self._sharing = workers
+            try:
+                self._verify_on_threads(upcoming, workers, spent, finish)
+            finally:
+                self._sharing = 1
+        return [tried[k] for k in sorted(tried)]
+
+    def _verify_on_threads(self, upcoming: Iterator, workers: int, spent: Callable[[], bool],
+                           finish: Callable) -> None:
+        with one_library_thread_each(), ThreadPoolExecutor(workers, thread_name_prefix="verify") as pool:
+            running: dict = {}
+            while True:
+                while len(running) < workers and not spent():
+                    nxt = next(upcoming, None)
+                    if nxt is None:
+                        break
+                    running[pool.submit(self.verify, nxt[1])] = nxt
+                if not running:
+                    return
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    k, candidate = running.pop(future)
+                    finish(k, candidate, future.result())
 
     def cost(self, pairs: list[tuple[int, int]]) -> float:
         """Seconds verifying ``pairs`` took, counting each keyframe's features once, as if no
-        earlier caller had filled the caches (a fair time per loop mode)."""
+        earlier caller had filled the caches (a fair time per loop mode). Work done while
+        ``workers`` threads verified at once is charged its thread's time / workers: its share
+        of the wall clock."""
         touched = {k for pair in pairs for k in pair}
         return (sum(self.pair_seconds.get(tuple(p), 0.0) for p in pairs)
                 + sum(self.feature_seconds.get(k, 0.0) for k in touched))
@@ -137,10 +204,35 @@ class Verifier:
         ASIFT ones; computed once and cached (their time in feature_seconds)."""
         cfg = self.config
         kind = cfg.fallback if fallback else cfg.feature
-        cached = self._features.get((kind, keyframe.id))
-        if cached is not None:
-            return cached
+        key = (kind, keyframe.id)
+        while True:  # one thread computes a keyframe's features; the others wait for them
+            with self._lock:
+                cached = self._features.get(key)
+                if cached is not None:
+                    return cached
+                busy = self._computing.get(key)
+                if busy is None:
+                    self._computing[key] = threading.Event()
+                    break
+            start = time.perf_counter()
+            busy.wait()  # not the pair's time: the keyframe is charged for its features
+            self._thread.feature_s = getattr(self._thread, "feature_s", 0.0) + time.perf_counter() - start
+        cached = None
         start = time.perf_counter()
+        try:
+            cached = self._compute_features(keyframe, fallback, kind)
+        finally:
+            self._thread.feature_s = getattr(self._thread, "feature_s", 0.0) + time.perf_counter() - start
+            seconds = (time.perf_counter() - start) / self._sharing
+            with self._lock:
+                if cached is not None:
+                    self._features[key] = cached
+                    self.feature_seconds[keyframe.id] = self.feature_seconds.get(keyframe.id, 0.0) + seconds
+                self._computing.pop(key).set()
+        return cached
+
+    def _compute_features(self, keyframe: Keyframe, fallback: bool, kind: str) -> _Features:
+        cfg = self.config
         given = self.local_features.get(keyframe.id) if self.local_features else None
         if not fallback and given is not None and kind == "rootsift" and cfg.feature_scale == 1.0:
             uv, desc = given
@@ -149,10 +241,7 @@ class Verifier:
             cap = cfg.fallback_max_features if fallback else cfg.max_features
             uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback,
                                max_tilt=cfg.fallback_max_tilt, rotate_step=cfg.fallback_rotate_step)
-        cached = _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
-        self._features[(kind, keyframe.id)] = cached
-        self.feature_seconds[keyframe.id] = self.feature_seconds.get(keyframe.id, 0.0) + time.perf_counter() - start
-        return cached
+        return _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
 
     def _pnp(self, kf_i: Keyframe, kf_j: Keyframe, fallback: bool) -> Union[tuple[np.ndarray, dict], Rejection]:
         """PnP from the matched features of one stage: (T_ij, stats) or the Rejection."""
@@ -275,6 +364,10 @@ class Verifier:
         return result.transformation.cpu().numpy(), min(fitness, 1.0), float(result.inlier_rmse)
 
     def _image(self, keyframe: Keyframe) -> _Images:
+        with self._lock:  # a few milliseconds: the other threads may wait
+            return self._image_locked(keyframe)
+
+    def _image_locked(self, keyframe: Keyframe) -> _Images:
         cached = self._images.get(keyframe.id)
         if cached is None:
             depth = np.where(keyframe.depth < self.config.depth_max, keyframe.depth, 0.0)
@@ -285,6 +378,25 @@ class Verifier:
             cached = _Images(rgbd, int(np.count_nonzero(depth > 0)))
             self._images[keyframe.id] = cached
         return cached
+
+
+@contextmanager
+def one_library_thread_each() -> Iterator[None]:
+    """While candidates are verified on several threads: OpenCV and BLAS on one thread each
+    (their own thread pools would only contend with the other verifiers: ASIFT on two OpenCV
+    threads saved 2 % of a serial verification), and Open3D's log held at errors for the whole
+    time, because each ICP's ``VerbosityContextManager`` sets and restores one global level,
+    which threads entering and leaving it out of turn would leave changed."""
+    from threadpoolctl import threadpool_limits
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"), \
+                o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            yield
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def local_features_of(descriptors: Any) -> Optional[dict[int, tuple[np.ndarray, np.ndarray]]]:
