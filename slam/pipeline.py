@@ -119,7 +119,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         descriptors = None
         if config.loops.mode != "none":
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings, features)
-        verifier = new_verifier(tracking.keyframes, config, descriptors)
+        verifier = new_verifier(tracking.keyframes, config, descriptors, features)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings,
                                      last_mode=True)
         result.files = {**files, **result.files}
@@ -183,10 +183,12 @@ def close_loops_and_map(dataset: RGBDDataset, tracking: TrackingOutput, descript
 def keyframe_features(config: SlamConfig):
     """A :class:`slam.frontend.descriptors.KeyframeFeatures` for :func:`track` to fill and
     :func:`describe` to read: the description's RootSIFT extracted on the second core while tracking
-    runs. The caller closes it."""
+    runs, and verification's fallback (ASIFT) features from what is left idle until the first
+    candidate is verified (:func:`new_verifier` takes it). The caller closes it."""
     from slam.frontend.descriptors import KeyframeFeatures
+    from slam.frontend.verify import fallback_extractor
 
-    return KeyframeFeatures(config.descriptors.max_features)
+    return KeyframeFeatures(config.descriptors.max_features, fallback_extractor(config.verify))
 
 
 def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dict,
@@ -224,12 +226,13 @@ def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: boo
     return descriptors
 
 
-def new_verifier(keyframes: list, config: SlamConfig, descriptors=None):
+def new_verifier(keyframes: list, config: SlamConfig, descriptors=None, features=None):
     """The verifier of ``keyframes``, reusing the description stage's local features (when
-    ``descriptors`` is given): one per run, shared by every mode of a comparison."""
+    ``descriptors`` is given) and the fallback features ``features`` (from
+    :func:`keyframe_features`) computed ahead: one per run, shared by every mode of a comparison."""
     from slam.frontend.verify import Verifier, local_features_of
 
-    return Verifier(keyframes, config.verify, local_features_of(descriptors))
+    return Verifier(keyframes, config.verify, local_features_of(descriptors), background=features)
 
 
 def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,

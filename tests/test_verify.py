@@ -228,3 +228,47 @@ def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
     assert len(calls) == len(set(verifier._features)) and set(verifier.feature_seconds) == {0, 1, 2, 3}
     # what was charged is a share of the wall clock: the pairs' and features' seconds / 2
     assert verifier.cost([(c.i, c.j) for c in queue]) > 0
+
+
+def test_fallback_features_computed_ahead_are_used_and_charged(keyframes, monkeypatch):
+    """ASIFT extracted by KeyframeFeatures' background worker (as while tracking runs): the
+    verifier takes the finished ones at its first queue and extracts none of them again, the
+    outcomes are those of a verifier that extracted everything itself, and each keyframe is
+    charged the worker's CPU seconds; OpenCV's thread count is restored once the worker stops."""
+    import cv2
+
+    import slam.frontend.verify as verify_module
+    from slam.frontend.descriptors import KeyframeFeatures
+    from slam.frontend.verify import fallback_extractor
+
+    config = VerifyConfig()
+    assert fallback_extractor(config.model_copy(update={"fallback": "none"})) is None
+    queue = [LoopCandidate(0, 2, 0.9), LoopCandidate(1, 2, 0.8)]  # 2 looks away: the fallback is tried
+    alone = Verifier(keyframes, config).verify_queue(queue, workers=1)
+    assert all(r.stats.get("features") == "asift" for _, r in alone)
+
+    threads = cv2.getNumThreads()
+    ahead = KeyframeFeatures(1000, fallback_extractor(config))
+    for kf in keyframes[:3]:
+        ahead.submit(kf)
+    from concurrent.futures import wait
+
+    wait(list(ahead._fallback_futures.values()))  # as if tracking had left the time to finish them
+    calls: list = []
+    extract = verify_module.extract
+
+    def counted(rgb, **kwargs):
+        calls.append(kwargs["kind"])
+        return extract(rgb, **kwargs)
+
+    monkeypatch.setattr(verify_module, "extract", counted)
+    verifier = Verifier(keyframes, config, background=ahead)
+    tried = verifier.verify_queue(queue, workers=1)
+    ahead.close()
+    assert cv2.getNumThreads() == threads
+    assert "asift" not in calls and verifier.background is None
+    for (_, a), (_, b) in zip(alone, tried):
+        assert type(a) is type(b) and a.reason == b.reason and a.stats == b.stats
+    stored = fallback_extractor(config)(keyframes[2].rgb)[1]
+    assert stored.dtype == np.uint8  # whole-number SIFT values kept in a quarter of the memory
+    assert all(verifier.feature_seconds[k] > 0 for k in (0, 1, 2))

@@ -480,26 +480,80 @@ class KeyframeFeatures:
     (``extract`` is deterministic for an image). ``submit`` takes each new keyframe; ``get``
     waits for one's result (None for a keyframe never submitted); ``close`` drops the rest."""
 
-    def __init__(self, max_features: int):
+    def __init__(self, max_features: int, fallback: Optional[Callable[[np.ndarray], tuple]] = None):
         from concurrent.futures import ThreadPoolExecutor
 
         self.max_features = max_features
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift", initializer=_yield_to_others)
         self._futures: dict = {}
+        # fallback: loop verification's second-stage features of an image (ASIFT), computed on
+        # a third thread at the lowest priority from what the other two leave idle, until
+        # fallback_results() is called; only its finished results are kept.
+        self._fallback = fallback
+        self._fallback_pool = None
+        self._fallback_futures: dict = {}
+        self._opencv_threads: Optional[int] = None
+        if fallback is not None:
+            self._fallback_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="asift",
+                                                     initializer=_yield_to_all)
+            # OpenCV's own worker threads would run these detections at the tracker's priority
+            # (demo frames: tracking 35.8 -> 41.4 s beside them; on one OpenCV thread 37.7 ->
+            # 37.6 s while 155 keyframes were done); one thread makes the nice hold.
+            self._opencv_threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
 
     def submit(self, keyframe: Keyframe) -> None:
         self._futures[keyframe.id] = self._pool.submit(extract, keyframe.rgb, "rootsift",
                                                        max_features=self.max_features)
+        if self._fallback_pool is not None:
+            self._fallback_futures[keyframe.id] = self._fallback_pool.submit(_timed, self._fallback, keyframe.rgb)
 
     def get(self, keyframe: Keyframe) -> Optional[tuple[np.ndarray, np.ndarray]]:
         future = self._futures.pop(keyframe.id, None)
         return None if future is None else future.result()
+
+    def fallback_results(self) -> dict[int, tuple[np.ndarray, np.ndarray, float]]:
+        """Stop the fallback worker (the keyframes not started are dropped, the one under way
+        is finished) and return {keyframe id: (keypoints, descriptors, CPU seconds)} of those done."""
+        if self._fallback_pool is None:
+            return {}
+        for future in self._fallback_futures.values():
+            future.cancel()
+        self._fallback_pool.shutdown(wait=True)
+        done = {k: f.result() for k, f in self._fallback_futures.items() if not f.cancelled()}
+        self._fallback_futures.clear()
+        self._fallback_pool = None
+        self._restore_opencv_threads()
+        return done
 
     def close(self) -> None:
         for future in self._futures.values():
             future.cancel()
         self._futures.clear()
         self._pool.shutdown(wait=True)
+        self.fallback_results()
+
+    def _restore_opencv_threads(self) -> None:
+        if self._opencv_threads is not None:
+            cv2.setNumThreads(self._opencv_threads)
+            self._opencv_threads = None
+
+
+def _timed(function: Callable[[np.ndarray], tuple], image: np.ndarray) -> tuple:
+    """function(image)'s two results and the CPU seconds of the calling thread it took."""
+    start = time.thread_time()
+    first, second = function(image)
+    return first, second, time.thread_time() - start
+
+
+def _yield_to_all() -> None:
+    """The lowest scheduling priority for the calling thread (nice 19, per thread on Linux)."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 19)
+    except (AttributeError, OSError, PermissionError):
+        pass
 
 
 def _yield_to_others() -> None:

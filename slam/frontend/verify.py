@@ -105,6 +105,8 @@ class Verifier:
     _computing: dict[tuple[str, int], threading.Event] = field(default_factory=dict, repr=False)
     _thread: threading.local = field(default_factory=threading.local, repr=False)  # .feature_s: this thread's
     _sharing: int = 1  # threads verifying at once, which share the wall clock
+    background: Any = None  # a KeyframeFeatures whose fallback_results() are taken at the first verify_queue
+    _precomputed: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict, repr=False)
 
     def verify(self, candidate: LoopCandidate) -> Union[LoopEdge, Rejection]:
         """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection."""
@@ -137,6 +139,7 @@ class Verifier:
         done reaches ``budget_s`` (0: no limit); the ones under way then are finished. Returns
         (candidate, result) for every candidate tried, in queue order, so that the same
         candidates give the same list on any number of workers. ``on_done`` is called after each."""
+        self.take_background()
         tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
         done: list[tuple[int, int]] = []
 
@@ -180,6 +183,17 @@ class Verifier:
                     k, candidate = running.pop(future)
                     finish(k, candidate, future.result())
 
+    def take_background(self) -> None:
+        """Stop the ``background`` worker and keep the fallback features it finished: each is
+        used as if computed here and charged what it cost there (its thread's CPU seconds)."""
+        if self.background is not None:
+            done = self.background.fallback_results()
+            self._precomputed.update(done)
+            self.background = None
+            if done:
+                log.info("fallback (%s) features of %d of %d keyframes computed ahead, from idle CPU",
+                         self.config.fallback, len(done), len(self.keyframes))
+
     def cost(self, pairs: list[tuple[int, int]]) -> float:
         """Seconds verifying ``pairs`` took, counting each keyframe's features once, as if no
         earlier caller had filled the caches (a fair time per loop mode). Work done while
@@ -197,6 +211,8 @@ class Verifier:
         self._features.clear()
         self._images.clear()
         self.local_features = None
+        self.take_background()
+        self._precomputed.clear()
 
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
@@ -217,13 +233,13 @@ class Verifier:
             start = time.perf_counter()
             busy.wait()  # not the pair's time: the keyframe is charged for its features
             self._thread.feature_s = getattr(self._thread, "feature_s", 0.0) + time.perf_counter() - start
-        cached = None
+        cached, seconds = None, None
         start = time.perf_counter()
         try:
-            cached = self._compute_features(keyframe, fallback, kind)
+            cached, seconds = self._compute_features(keyframe, fallback, kind)
         finally:
             self._thread.feature_s = getattr(self._thread, "feature_s", 0.0) + time.perf_counter() - start
-            seconds = (time.perf_counter() - start) / self._sharing
+            seconds = (time.perf_counter() - start if seconds is None else seconds) / self._sharing
             with self._lock:
                 if cached is not None:
                     self._features[key] = cached
@@ -231,17 +247,24 @@ class Verifier:
                 self._computing.pop(key).set()
         return cached
 
-    def _compute_features(self, keyframe: Keyframe, fallback: bool, kind: str) -> _Features:
+    def _compute_features(self, keyframe: Keyframe, fallback: bool, kind: str) -> tuple[_Features, Optional[float]]:
+        """The features and, for ones computed ahead by the background worker, the seconds
+        they cost there (None: the time taken here)."""
         cfg = self.config
         given = self.local_features.get(keyframe.id) if self.local_features else None
-        if not fallback and given is not None and kind == "rootsift" and cfg.feature_scale == 1.0:
+        done = self._precomputed.pop(keyframe.id, None) if fallback else None
+        seconds = None
+        if done is not None:
+            uv, desc, seconds = done
+        elif not fallback and given is not None and kind == "rootsift" and cfg.feature_scale == 1.0:
             uv, desc = given
         else:
             scale = cfg.fallback_scale if fallback else cfg.feature_scale
             cap = cfg.fallback_max_features if fallback else cfg.max_features
             uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback,
                                max_tilt=cfg.fallback_max_tilt, rotate_step=cfg.fallback_rotate_step)
-        return _Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128))
+        return (_Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128)),
+                seconds)
 
     def _pnp(self, kf_i: Keyframe, kf_j: Keyframe, fallback: bool) -> Union[tuple[np.ndarray, dict], Rejection]:
         """PnP from the matched features of one stage: (T_ij, stats) or the Rejection."""
@@ -378,6 +401,24 @@ class Verifier:
             cached = _Images(rgbd, int(np.count_nonzero(depth > 0)))
             self._images[keyframe.id] = cached
         return cached
+
+
+def fallback_extractor(config: VerifyConfig) -> Optional[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]]:
+    """What :meth:`Verifier.features` computes for the fallback stage, as a function of a
+    keyframe image returning (keypoints, descriptors as uint8: SIFT's are whole numbers up to
+    255, and a quarter of the memory while they wait), to run ahead of verification
+    (:class:`slam.frontend.descriptors.KeyframeFeatures`); None without a fallback."""
+    if config.fallback in ("none", config.feature):
+        return None
+
+    def asift(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv, desc = extract(rgb, kind=config.fallback, max_features=config.fallback_max_features,
+                           scale=config.fallback_scale, spread=True, max_tilt=config.fallback_max_tilt,
+                           rotate_step=config.fallback_rotate_step)
+        small = desc.astype(np.uint8)
+        return uv, (small if np.array_equal(small, desc) else desc)
+
+    return asift
 
 
 @contextmanager
