@@ -333,10 +333,12 @@ def _plots(out_dir: Path, dataset: RGBDDataset, tracking, runs: dict[str, RunRes
     return files
 
 
-def plot_mesh_top_views(path: Path, meshes: dict[str, Path], max_points: int = 200_000) -> Path:
+def plot_mesh_top_views(path: Path, meshes: dict[str, Path], pixels: int = 400) -> Path:
     """A top view of each mode's fused mesh (its vertices in their colours, seen along the axis
-    of least spread, nearest the viewer drawn last), side by side on one PNG: where a loop
-    closure doubled or bent a wall, it shows."""
+    of least spread: in each pixel the vertex nearest the viewer), side by side on one PNG:
+    where a loop closure doubled or bent a wall, it shows. Each view is an image of ``pixels``
+    along its longer side, projected here (a scatter of the vertices drew the demo's four
+    meshes in 3.9 s)."""
     import open3d as o3d
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -350,18 +352,13 @@ def plot_mesh_top_views(path: Path, meshes: dict[str, Path], max_points: int = 2
         mesh = o3d.io.read_triangle_mesh(str(mesh_path))
         v = np.asarray(mesh.vertices)
         ax.set_title(f"{mode}: {len(mesh.triangles)} triangles", fontsize=9)
-        ax.set_aspect("equal")
         if len(v) == 0:
             ax.text(0.5, 0.5, "empty mesh", ha="center", transform=ax.transAxes)
             continue
         colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(v), 3), 0.5)
-        if len(v) > max_points:
-            keep = np.random.default_rng(0).choice(len(v), max_points, replace=False)
-            v, colours = v[keep], colours[keep]
-        up = int(np.argmin(v.std(axis=0)))
-        a, b = [k for k in range(3) if k != up]
-        order = np.argsort(v[:, up])
-        ax.scatter(v[order, a], v[order, b], c=np.clip(colours[order], 0, 1), s=0.3, linewidths=0)
+        image, extent, (a, b) = top_view(v, colours, pixels)
+        ax.imshow(image, origin="lower", extent=extent, interpolation="nearest")
+        ax.set_aspect("equal")
         ax.set_xlabel(f"{'xyz'[a]} (m)", fontsize=8)
         ax.set_ylabel(f"{'xyz'[b]} (m)", fontsize=8)
         ax.tick_params(labelsize=7)
@@ -369,6 +366,26 @@ def plot_mesh_top_views(path: Path, meshes: dict[str, Path], max_points: int = 2
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     return Path(path)
+
+
+def top_view(points: np.ndarray, colours: np.ndarray, pixels: int) -> tuple[np.ndarray, list[float], tuple[int, int]]:
+    """Points (N, 3) and colours (N, 3) in [0, 1] seen along their axis of least spread, from
+    its high end: an RGB image (rows along the second remaining axis, white where no point
+    falls) whose every pixel has the colour of its highest point; its extent [a0, a1, b0, b1]
+    in metres and the two axes (a, b) it spans."""
+    up = int(np.argmin(points.std(axis=0)))
+    a, b = [k for k in range(3) if k != up]
+    low, high = points[:, [a, b]].min(axis=0), points[:, [a, b]].max(axis=0)
+    size = max(float((high - low).max()), 1e-6) / pixels
+    shape = np.maximum(np.ceil((high - low) / size).astype(int), 1)  # (width, height)
+    cell = np.minimum(((points[:, [a, b]] - low) / size).astype(int), shape - 1)
+    index = cell[:, 1] * shape[0] + cell[:, 0]
+    order = np.lexsort((points[:, up], index))  # by pixel, then height: each pixel's last is its top
+    top = order[np.r_[index[order][1:] != index[order][:-1], True]]
+    image = np.ones((shape[1] * shape[0], 3))
+    image[index[top]] = np.clip(colours[top], 0.0, 1.0)
+    extent = [float(low[0]), float(low[0] + shape[0] * size), float(low[1]), float(low[1] + shape[1] * size)]
+    return image.reshape(shape[1], shape[0], 3), extent, (a, b)
 
 
 def plot_trajectories(path: Path, dataset: RGBDDataset, tracking, runs: dict[str, RunResult]) -> Path:

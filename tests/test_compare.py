@@ -424,3 +424,20 @@ def test_the_readme_documents_every_comparison_key_the_tests_require():
     start = text.index("`comparison.json` (mode ->")
     documented = set(re.findall(r"`([a-z_]+)`", text[start:text.index("rewritten after each mode", start)]))
     assert REQUIRED <= documented, REQUIRED - documented
+
+
+def test_top_view_shows_the_highest_point_of_each_pixel():
+    from slam.compare import top_view
+
+    # a red floor at z = 0 over 2 x 1 m, a green box top at z = 0.5 over one corner; z spreads least
+    xs, ys = np.meshgrid(np.linspace(0, 2, 81), np.linspace(0, 1, 41))
+    floor = np.c_[xs.ravel(), ys.ravel(), np.zeros(xs.size)]
+    box = floor[(floor[:, 0] < 0.5) & (floor[:, 1] < 0.5)] + [0, 0, 0.5]
+    points = np.r_[box, floor]  # the box first: the order given must not matter
+    colours = np.r_[np.tile([0.0, 1.0, 0.0], (len(box), 1)), np.tile([1.0, 0.0, 0.0], (len(floor), 1))]
+    image, extent, axes = top_view(points, colours, pixels=40)
+    assert axes == (0, 1) and image.shape == (20, 40, 3)
+    assert extent[0] == 0 and abs(extent[1] - 2) < 1e-9 and abs(extent[3] - 1) < 1e-9
+    assert np.array_equal(image[2, 2], [0, 1, 0])      # over the box: its top, not the floor
+    assert np.array_equal(image[15, 30], [1, 0, 0])    # elsewhere the floor
+    assert not np.all(image == 1.0, axis=2).any()      # every pixel covered by this dense grid

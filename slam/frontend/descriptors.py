@@ -478,7 +478,10 @@ class KeyframeFeatures:
     the demo's frames; less is left where the decoder has large PNGs) and OpenCV releases the GIL
     while it detects. The same features as extracted later
     (``extract`` is deterministic for an image). ``submit`` takes each new keyframe; ``get``
-    waits for one's result (None for a keyframe never submitted); ``close`` drops the rest."""
+    waits for one's result (None for a keyframe never submitted); ``close`` drops the rest.
+    With ``fallback`` (:func:`slam.frontend.verify.fallback_extractor`), loop verification's
+    ASIFT is extracted too, on a third thread at nice 19, until ``fallback_results`` (the
+    verifier calls it before its first candidate); OpenCV runs on one thread meanwhile."""
 
     def __init__(self, max_features: int, fallback: Optional[Callable[[np.ndarray], tuple]] = None):
         from concurrent.futures import ThreadPoolExecutor
