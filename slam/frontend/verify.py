@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class _Features:
     keypoints: np.ndarray  # (N, 2) pixels at keyframe scale
-    descriptors: np.ndarray  # (N, 128) float32
+    descriptors: np.ndarray  # (N, 128) float32, or uint8 where every value is a whole number (SIFT's, ASIFT's)
 
 
 @dataclass
@@ -263,8 +263,7 @@ class Verifier:
             cap = cfg.fallback_max_features if fallback else cfg.max_features
             uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback,
                                max_tilt=cfg.fallback_max_tilt, rotate_step=cfg.fallback_rotate_step)
-        return (_Features(np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(desc, np.float32).reshape(-1, 128)),
-                seconds)
+        return _Features(np.asarray(uv, np.float64).reshape(-1, 2), compact(desc).reshape(-1, 128)), seconds
 
     def _pnp(self, kf_i: Keyframe, kf_j: Keyframe, fallback: bool) -> Union[tuple[np.ndarray, dict], Rejection]:
         """PnP from the matched features of one stage: (T_ij, stats) or the Rejection."""
@@ -415,10 +414,18 @@ def fallback_extractor(config: VerifyConfig) -> Optional[Callable[[np.ndarray], 
         uv, desc = extract(rgb, kind=config.fallback, max_features=config.fallback_max_features,
                            scale=config.fallback_scale, spread=True, max_tilt=config.fallback_max_tilt,
                            rotate_step=config.fallback_rotate_step)
-        small = desc.astype(np.uint8)
-        return uv, (small if np.array_equal(small, desc) else desc)
+        return uv, compact(desc)
 
     return asift
+
+
+def compact(descriptors: np.ndarray) -> np.ndarray:
+    """Descriptors as uint8 where that holds them exactly (OpenCV's SIFT values are whole numbers
+    up to 255: a quarter of float32's memory, 0.4 instead of 1.5 MB for 3000 ASIFT features;
+    the matcher converts them per pair), else as float32 (RootSIFT)."""
+    desc = np.asarray(descriptors, np.float32)
+    small = desc.astype(np.uint8)
+    return small if np.array_equal(small, desc) else desc
 
 
 @contextmanager
