@@ -202,10 +202,8 @@ def test_two_threads_give_the_same_results_and_compute_each_keyframe_once(keyfra
         o3d.utility.set_max_threads(threads)
 
 
-def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
-    queue = [LoopCandidate(0, 1, 0.9), LoopCandidate(0, 3, 0.8), LoopCandidate(1, 3, 0.7),
-             LoopCandidate(0, 2, 0.6), LoopCandidate(2, 3, 0.5)]
-    serial = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
+def _count_extractions(monkeypatch, verify_module) -> list:
+    """The kinds of features the verifier extracts from now on, one entry per call."""
     calls: list = []
     extract = verify_module.extract
 
@@ -214,6 +212,14 @@ def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
         return extract(rgb, **kwargs)
 
     monkeypatch.setattr(verify_module, "extract", counted)
+    return calls
+
+
+def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
+    queue = [LoopCandidate(0, 1, 0.9), LoopCandidate(0, 3, 0.8), LoopCandidate(1, 3, 0.7),
+             LoopCandidate(0, 2, 0.6), LoopCandidate(2, 3, 0.5)]
+    serial = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
+    calls = _count_extractions(monkeypatch, verify_module)
     verifier = Verifier(keyframes, VerifyConfig())
     parallel = verifier.verify_queue(queue, workers=2)
     assert [c for c, _ in parallel] == queue and len(serial) == len(queue)
@@ -254,14 +260,7 @@ def test_fallback_features_computed_ahead_are_used_and_charged(keyframes, monkey
     from concurrent.futures import wait
 
     wait(list(ahead._fallback_futures.values()))  # as if tracking had left the time to finish them
-    calls: list = []
-    extract = verify_module.extract
-
-    def counted(rgb, **kwargs):
-        calls.append(kwargs["kind"])
-        return extract(rgb, **kwargs)
-
-    monkeypatch.setattr(verify_module, "extract", counted)
+    calls = _count_extractions(monkeypatch, verify_module)
     verifier = Verifier(keyframes, config, background=ahead)
     tried = verifier.verify_queue(queue, workers=1)
     ahead.close()
