@@ -593,3 +593,25 @@ def test_vlad_vocabulary_iterations_reach_the_kmeans(vlad_run, monkeypatch):
                         lambda *a, **k: (seen.update(k), real(*a, **k))[1])
     descriptors_module._vlad_vocabulary(local, DescriptorConfig(vocabulary_size=8, vocabulary_iterations=7))
     assert seen["iterations"] == 7
+
+
+def test_failed_side_work_is_left_to_the_verifier():
+    """A fallback extraction that raises on the worker is dropped, not raised into the run."""
+    from concurrent.futures import wait
+
+    from slam.frontend.descriptors import KeyframeFeatures
+
+    def broken(rgb):
+        if rgb[0, 0, 0] == 1:
+            raise RuntimeError("side work failed")
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+
+    features = KeyframeFeatures(100, broken)
+    good, bad = (np.zeros((8, 8, 3), np.uint8) for _ in range(2))
+    bad[0, 0, 0] = 1
+    for k, rgb in enumerate((good, bad)):
+        features.submit(Keyframe(k, k, float(k), np.eye(4), rgb, np.ones((8, 8), np.float32), None))
+    wait(list(features._fallback_futures.values()))
+    done = features.fallback_results()
+    features.close()
+    assert set(done) == {0} and done[0][2] >= 0.0

@@ -523,7 +523,9 @@ class KeyframeFeatures:
         for future in self._fallback_futures.values():
             future.cancel()
         self._fallback_pool.shutdown(wait=True)
-        done = {k: f.result() for k, f in self._fallback_futures.items() if not f.cancelled()}
+        # side work that failed is left to the verifier, which computes (or fails) in the open
+        done = {k: f.result() for k, f in self._fallback_futures.items()
+                if not f.cancelled() and f.exception() is None}
         self._fallback_futures.clear()
         self._fallback_pool = None
         self._restore_opencv_threads()
