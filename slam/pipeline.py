@@ -102,7 +102,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
     out_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     handler = attach_run_log(out_dir / "run.log")
-    features = None  # the RootSIFT worker, while there is one
+    features = None  # the RootSIFT and ASIFT workers (keyframe_features), while there are any
     try:
         prepare(config)
         log.info("slam-app %s: %s (%d frames, %s layout) -> %s", __version__, dataset.root, len(dataset),

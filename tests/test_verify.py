@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -221,7 +223,9 @@ def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
     serial = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
     calls = _count_extractions(monkeypatch, verify_module)
     verifier = Verifier(keyframes, VerifyConfig())
+    start = time.perf_counter()
     parallel = verifier.verify_queue(queue, workers=2)
+    wall = time.perf_counter() - start
     assert [c for c, _ in parallel] == queue and len(serial) == len(queue)
     for (_, a), (_, b) in zip(serial, parallel):
         assert type(a) is type(b)
@@ -232,8 +236,9 @@ def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
     assert sum(isinstance(r, LoopEdge) for _, r in parallel) >= 2
     assert calls.count("rootsift") == 4  # keyframes 0-3, once each
     assert len(calls) == len(set(verifier._features)) and set(verifier.feature_seconds) == {0, 1, 2, 3}
-    # what was charged is a share of the wall clock: the pairs' and features' seconds / 2
-    assert verifier.cost([(c.i, c.j) for c in queue]) > 0
+    # what was charged is a share of the wall clock: each thread's seconds / 2, so no more than
+    # the call took (charging each thread's seconds whole would count the overlap twice)
+    assert 0 < verifier.cost([(c.i, c.j) for c in queue]) <= wall
 
 
 def test_fallback_features_computed_ahead_are_used_and_charged(keyframes, monkeypatch):

@@ -487,7 +487,8 @@ class KeyframeFeatures:
         from concurrent.futures import ThreadPoolExecutor
 
         self.max_features = max_features
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift", initializer=_yield_to_others)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rootsift", initializer=_lower_priority,
+                                        initargs=(10,))
         self._futures: dict = {}
         # fallback: loop verification's second-stage features of an image (ASIFT), computed on
         # a third thread at the lowest priority from what the other two leave idle, until
@@ -498,7 +499,7 @@ class KeyframeFeatures:
         self._opencv_threads: Optional[int] = None
         if fallback is not None:
             self._fallback_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="asift",
-                                                     initializer=_yield_to_all)
+                                                     initializer=_lower_priority, initargs=(19,))
             # OpenCV's own worker threads would run these detections at the tracker's priority
             # (demo frames: tracking 35.8 -> 41.4 s beside them; on one OpenCV thread 37.7 ->
             # 37.6 s while 155 keyframes were done); one thread makes the nice hold.
@@ -551,24 +552,14 @@ def _timed(function: Callable[[np.ndarray], tuple], image: np.ndarray) -> tuple:
     return first, second, time.thread_time() - start
 
 
-def _yield_to_all() -> None:
-    """The lowest scheduling priority for the calling thread (nice 19, per thread on Linux)."""
+def _lower_priority(nice: int) -> None:
+    """Lower the calling thread's scheduling priority to ``nice`` (Linux: nice is per thread), so
+    that work done on the side yields the cores to the tracker and the frame decoder (the RootSIFT
+    worker at 10: on tum_fr1_rpy, without it, tracking was 1-2 s slower; the ASIFT one at 19)."""
     import os
 
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, 19)
-    except (AttributeError, OSError, PermissionError):
-        pass
-
-
-def _yield_to_others() -> None:
-    """Lower the calling thread's scheduling priority (Linux: nice is per thread), so that work
-    done on the side yields the cores to the tracker and the frame decoder (on tum_fr1_rpy,
-    without it, tracking was 1-2 s slower)."""
-    import os
-
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, 10)
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
     except (AttributeError, OSError, PermissionError):
         pass
 

@@ -38,6 +38,7 @@ The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import threading
 import time
@@ -258,10 +259,10 @@ class Verifier:
             uv, desc, seconds = done
         elif not fallback and given is not None and kind == "rootsift" and cfg.feature_scale == 1.0:
             uv, desc = given
+        elif fallback:
+            uv, desc = fallback_features(keyframe.rgb, cfg)
         else:
-            scale = cfg.fallback_scale if fallback else cfg.feature_scale
-            cap = cfg.fallback_max_features if fallback else cfg.max_features
-            uv, desc = extract(keyframe.rgb, kind=kind, max_features=cap, scale=scale, spread=fallback,
+            uv, desc = extract(keyframe.rgb, kind=kind, max_features=cfg.max_features, scale=cfg.feature_scale,
                                max_tilt=cfg.fallback_max_tilt, rotate_step=cfg.fallback_rotate_step)
         return _Features(np.asarray(uv, np.float64).reshape(-1, 2), compact(desc).reshape(-1, 128)), seconds
 
@@ -402,21 +403,21 @@ class Verifier:
         return cached
 
 
+def fallback_features(rgb: np.ndarray, config: VerifyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The fallback stage's features of a keyframe image (``config.fallback``, ASIFT): keypoints
+    and descriptors as :func:`compact` keeps them."""
+    uv, desc = extract(rgb, kind=config.fallback, max_features=config.fallback_max_features,
+                       scale=config.fallback_scale, spread=True, max_tilt=config.fallback_max_tilt,
+                       rotate_step=config.fallback_rotate_step)
+    return uv, compact(desc)
+
+
 def fallback_extractor(config: VerifyConfig) -> Optional[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]]:
-    """What :meth:`Verifier.features` computes for the fallback stage, as a function of a
-    keyframe image returning (keypoints, descriptors as uint8: SIFT's are whole numbers up to
-    255, and a quarter of the memory while they wait), to run ahead of verification
-    (:class:`slam.frontend.descriptors.KeyframeFeatures`); None without a fallback."""
+    """:func:`fallback_features` with ``config``, to run ahead of verification
+    (:class:`slam.frontend.descriptors.KeyframeFeatures`); None where the config has no fallback."""
     if config.fallback in ("none", config.feature):
         return None
-
-    def asift(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        uv, desc = extract(rgb, kind=config.fallback, max_features=config.fallback_max_features,
-                           scale=config.fallback_scale, spread=True, max_tilt=config.fallback_max_tilt,
-                           rotate_step=config.fallback_rotate_step)
-        return uv, compact(desc)
-
-    return asift
+    return functools.partial(fallback_features, config=config)
 
 
 def compact(descriptors: np.ndarray) -> np.ndarray:
