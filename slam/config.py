@@ -138,6 +138,23 @@ class TrackingConfig(_Closed):
                     "last keyframe; it is renewed (the frame fused, the model raycast) at every "
                     "keyframe and after this many frames",
     )
+    reference_delay: int = Field(
+        0, ge=0,
+        description="frames still tracked against the previous reference after a renewal is asked "
+                    "for, while the model is fused and raycast (on the worker process, "
+                    "model_worker); a fixed schedule, so the trajectory does not depend on timing. "
+                    "0: the next frame waits for it. Measured on this 2-core machine with the worker: "
+                    "tracking tum_fr1_rpy (preloaded) 7 % faster at 1 and 20 % at 2, ATE 0.0352 -> "
+                    "0.0356 / 0.0373 m; the whole office walk 0.062 -> 0.120 m at 1",
+    )
+    model_worker: bool = Field(
+        False,
+        description="fuse and raycast the tracking model in a worker process beside the tracking "
+                    "(Open3D holds the GIL, so a thread cannot overlap it); the same trajectory as "
+                    "in this process, bit for bit. Off by default: on 2 cores it competes with "
+                    "frame decoding, and `process` was 3 % slower with it (delay 1); for machines "
+                    "with more cores, with reference_delay >= 1",
+    )
     keyframe_translation: float = Field(0.10, gt=0, description="new keyframe after this much motion (m)")
     keyframe_rotation: float = Field(10.0, gt=0, description="... or this much rotation (deg)")
     keyframe_max_gap: int = Field(30, ge=1, description="... or after this many frames")

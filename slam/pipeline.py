@@ -549,6 +549,7 @@ def _write_pose_graph(out_dir: Path, odometry: list[OdometryEdge], loops: list[L
 def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphResult,
              trajectory: Trajectory, timings: dict) -> dict:
     from slam.eval.metrics import absolute_trajectory_error, relative_pose_error
+    from slam.frontend.tracking_model import workers_peak_rss_mb
 
     n = len(tracking.statuses)
     total = sum(timings.values())
@@ -564,7 +565,9 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
             **{stage: n / max(seconds, 1e-9) for stage, seconds in timings.items()},
             "end_to_end": n / max(total, 1e-9),
         },
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        # This process's peak and the tracking model's worker's (slam.frontend.tracking_model),
+        # summed: an upper bound of what the run held at once.
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + workers_peak_rss_mb(),
         "versions": _versions(),
     }
     if dataset.ground_truth is not None and dataset.has_ground_truth.sum() >= 2:

@@ -32,6 +32,7 @@ pixels differ between two runs). Decoding runs on a second thread either way (se
 
 from __future__ import annotations
 
+import collections
 import logging
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -41,8 +42,14 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 from slam.config import TrackingConfig
+from slam.frontend.tracking_model import (  # noqa: F401  (the weak-direction helpers are part of this API)
+    CastReference,
+    ModelRenewals,
+    point_to_plane_information,
+    surface_samples,
+    weak_direction_projector,
+)
 from slam.io.prefetch import prefetched
-from slam.threads import open3d_all_threads
 from slam.types import Frame, Intrinsics, Keyframe
 
 log = logging.getLogger(__name__)
@@ -122,33 +129,6 @@ def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> tu
     return np.stack([x, y, z], axis=1), mask
 
 
-def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """6x6 Gauss-Newton information of point-to-plane alignment onto ``points`` (N, 3) with
-    ``normals`` (N, 3), for a small motion (rotation vector, translation) applied on the left,
-    in Open3D's order (rotation first): sum of J^T J with J = [p x n, n]."""
-    J = np.hstack([np.cross(points, normals), normals])
-    return J.T @ J
-
-
-def weak_direction_projector(information: np.ndarray, min_ratio: float) -> Optional[np.ndarray]:
-    """Projector (6x6, on (rotation vector, translation)) onto the translations whose
-    point-to-plane information (the translation block, sum of n n^T) is below ``min_ratio`` of
-    the strongest, and onto the rotations, or None when no translation is weak: a single plane
-    leaves its two in-plane slides (and the turn about its normal, which the translation block
-    does not show: so the rotation too comes from the guess once the surfaces are degenerate),
-    a corridor (two parallel walls and a floor) the slide along it."""
-    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
-    if values[-1] <= 0:
-        return np.eye(6)
-    weak = vectors[:, values < min_ratio * values[-1]]
-    if weak.shape[1] == 0:
-        return None
-    projector = np.zeros((6, 6))
-    projector[:3, :3] = np.eye(3)
-    projector[3:, 3:] = weak @ weak.T
-    return projector
-
-
 def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.ndarray) -> np.ndarray:
     """``dense`` (T_ref_cur) with its motion along ``projector``'s directions replaced by that of
     ``guess``: the small left correction E = guess @ inv(dense) is projected and applied."""
@@ -159,36 +139,6 @@ def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.nd
     correction[:3, :3] = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
     correction[:3, 3] = xi[3:]
     return correction @ dense
-
-
-def surface_samples(depth_m: np.ndarray, intrinsics: Intrinsics, step: int = 4, span: int = 8,
-                    max_jump: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 3) and unit normals (N, 3), camera frame, on a ``step``-pixel grid of a depth
-    image (metres, 0 = none): normals from the cross product of central differences ``span``
-    pixels wide (wide enough that sensor noise does not invent tilts), where the four
-    neighbours are valid and within ``max_jump`` of the centre."""
-    h, w = depth_m.shape
-    k = intrinsics
-    rows = np.arange(span, h - span, step)
-    cols = np.arange(span, w - span, step)
-    rr, cc = np.meshgrid(rows, cols, indexing="ij")
-
-    def points(r, c):
-        z = depth_m[r, c]
-        return np.stack([(c - k.cx) * z / k.fx, (r - k.cy) * z / k.fy, z], axis=-1)
-
-    p = points(rr, cc)
-    right, left = points(rr, cc + span), points(rr, cc - span)
-    down, up = points(rr + span, cc), points(rr - span, cc)
-    z = p[..., 2]
-    ok = z > 0
-    for q in (right, left, down, up):
-        ok &= (q[..., 2] > 0) & (np.abs(q[..., 2] - z) < max_jump)
-    n = np.cross(right - left, down - up)
-    norm = np.linalg.norm(n, axis=-1)
-    ok &= norm > 0
-    n = n[ok] / norm[ok][:, None]
-    return p[ok], n
 
 
 class Tracker:
@@ -205,7 +155,6 @@ class Tracker:
             intrinsics.scaled(config.keyframe_scale) if config.keyframe_scale != 1 else intrinsics
         )
         self.rate_hz = rate_hz if rate_hz > 0 else 30.0
-        self._device = o3c.Device("CPU:0")
         self._K = o3c.Tensor(self.intrinsics.matrix, o3c.float64)
         self._method = {
             "point_to_plane": o3d.t.pipelines.odometry.Method.PointToPlane,
@@ -221,7 +170,13 @@ class Tracker:
         # jump too wide for it: sparse keyframes, a dropped frame).
         self._sift = cv2.SIFT_create(nfeatures=config.sift_features)
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
-        self._grid: Optional[o3d.t.geometry.VoxelBlockGrid] = None
+        # The local TSDF model, fused and raycast here or on a worker process; a renewal asked
+        # for after frame k is used from frame k + 1 + reference_delay (slam.frontend.tracking_model).
+        self._model = ModelRenewals(self.intrinsics, config, worker=config.model_worker)
+        self._due: collections.deque = collections.deque()  # (frame count it is used from, colour)
+        self._count = 0  # frames given to track()
+        self._depth_mm: Optional[np.ndarray] = None  # the current frame's depth, as the model takes it
+        self._rgb: Optional[np.ndarray] = None
         self._reference: Optional[o3d.t.geometry.RGBDImage] = None
         self._reference_pose = np.eye(4)
         self._weak: Optional[np.ndarray] = None  # projector onto the reference's weak directions
@@ -244,12 +199,13 @@ class Tracker:
     # -- public -------------------------------------------------------------------------------
     def track(self, frame: Frame) -> TrackStep:
         """Track one frame; returns its pose (T_world_cam), status and, if any, its keyframe."""
+        self._count += 1
         rgb, depth = self._resize(frame)
         features = self._features(rgb, depth)
         self._anchor_next = None  # a lost frame's followed tracks are not where this one sees them
         if np.count_nonzero(depth) < self.config.min_valid_depth * depth.size:
             step = self._no_depth_step(frame, features)
-        elif self._grid is None:
+        elif self._reference is None:
             self._set_input(rgb, depth)
             step = self._start_segment(frame, features, self._previous_pose)
         else:
@@ -263,6 +219,7 @@ class Tracker:
             a = self._anchor
             if a is None or len(a.points) < max(3 * self.config.pnp_min_inliers, a.start // 2):
                 self._anchor = self._new_anchor(features, step.pose)
+        self._catch_up()
         if step.status in self._MEASURED:
             self._since_reference += 1
             if keyframe is not None or self._since_reference >= self.config.reference_max_gap:
@@ -300,81 +257,49 @@ class Tracker:
 
     def _set_input(self, rgb: np.ndarray, depth: np.ndarray) -> None:
         depth_mm = np.clip(depth * 1000.0, 0, 65535).astype(np.uint16)
+        self._depth_mm, self._rgb = depth_mm, np.ascontiguousarray(rgb)
         self._source = o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb))),
-            o3d.t.geometry.Image(o3c.Tensor(depth_mm)),
+            o3d.t.geometry.Image(o3c.Tensor(self._rgb)), o3d.t.geometry.Image(o3c.Tensor(depth_mm)),
         )
 
-    def _new_model(self) -> None:
-        cfg = self.config
-        colour = cfg.method == "hybrid"
-        names = ("tsdf", "weight", "color") if colour else ("tsdf", "weight")
-        self._grid = o3d.t.geometry.VoxelBlockGrid(
-            attr_names=names,
-            attr_dtypes=(o3c.float32,) * len(names),
-            attr_channels=((1), (1), (3)) if colour else ((1), (1)),
-            voxel_size=cfg.voxel_size, block_resolution=cfg.block_resolution, block_count=cfg.block_count,
-            device=self._device,
-        )
-
-    def _fuse_into_model(self, depth, colour, pose: np.ndarray):
-        """Integrate one frame into the tracking model; returns its frustum's block coordinates."""
-        cfg = self.config
-        assert self._grid is not None
-        extrinsic = o3c.Tensor(np.linalg.inv(pose))
-        blocks = self._grid.compute_unique_block_coordinates(
-            depth, self._K, extrinsic, 1000.0, cfg.depth_max, cfg.trunc_voxel_multiplier
-        )
-        with open3d_all_threads():  # the same voxels on any thread count (slam.threads)
-            if cfg.method == "hybrid":
-                self._grid.integrate(blocks, depth, colour, self._K, extrinsic, 1000.0, cfg.depth_max,
-                                     cfg.trunc_voxel_multiplier)
-            else:
-                self._grid.integrate(blocks, depth, self._K, extrinsic, 1000.0, cfg.depth_max,
-                                     cfg.trunc_voxel_multiplier)
-        return blocks
+    def close(self) -> None:
+        """Let the tracking model's worker go (to the next tracker of this process)."""
+        self._due.clear()
+        self._model.close()
 
     def _renew_reference(self, pose: np.ndarray) -> None:
         """Fuse the current frame into the tracking model at ``pose`` and raycast the model
-        there: the reference the next frames are tracked against."""
-        assert self._grid is not None and self._source is not None
-        blocks = self._fuse_into_model(self._source.depth, self._source.color, pose)
-        self._cast_reference(pose, blocks, self._source.color)
+        there: the reference the frames from ``reference_delay`` frames on are tracked against."""
+        assert self._depth_mm is not None and self._source is not None
+        hybrid = self.config.method == "hybrid"
+        self._model.submit(self._depth_mm, self._rgb if hybrid else None, pose)
+        self._due.append((self._count + self.config.reference_delay, self._source.color))
+        self._since_reference = 0
         self.references += 1
 
-    def _cast_reference(self, pose: np.ndarray, blocks, colour) -> None:
-        """Raycast the tracking model at ``pose`` within ``blocks``: the new reference, with the
-        projector onto its weak point-to-plane directions."""
-        cfg = self.config
-        extrinsic = o3c.Tensor(np.linalg.inv(pose))
-        hybrid = cfg.method == "hybrid"
-        k = self.intrinsics
-        cast = self._grid.ray_cast(
-            blocks, self._K, extrinsic, k.width, k.height, ["depth", "color"] if hybrid else ["depth"],
-            1000.0, cfg.depth_min, cfg.depth_max, 0.0, cfg.trunc_voxel_multiplier, 8,
-        )
-        model_depth = cast["depth"]
-        if hybrid:
-            model_colour = o3d.t.geometry.Image(
-                o3c.Tensor(np.clip(cast["color"].numpy(), 0, 255).astype(np.uint8))
-            )
-        else:
-            model_colour = colour  # unused by point-to-plane
-        self._reference = o3d.t.geometry.RGBDImage(model_colour, o3d.t.geometry.Image(model_depth))
-        self._reference_pose = pose.copy()
-        self._since_reference = 0
-        depth_m = model_depth.numpy().reshape(k.height, k.width) / 1000.0
-        points, normals = surface_samples(depth_m, k)
-        if len(points) < 6:
-            self._weak = np.eye(6)
-        else:
-            self._weak = weak_direction_projector(point_to_plane_information(points, normals),
-                                                  cfg.min_conditioning)
+    def _catch_up(self) -> None:
+        """Track against the renewals due by this frame (asked for ``reference_delay`` + 1 or
+        more frames ago): called where the reference is first needed in a frame, so that the
+        worker's cast overlaps the motion guess, and at the end of every frame."""
+        frame = self._count - 1
+        while self._due and self._due[0][0] <= frame:
+            self._use(self._model.next_result(), self._due.popleft()[1])
+
+    def _use(self, cast: CastReference, colour) -> None:
+        """Track against ``cast`` from now on (``colour``: the image point-to-plane ignores)."""
+        if cast.colour is not None:
+            colour = o3d.t.geometry.Image(o3c.Tensor(cast.colour))
+        self._reference = o3d.t.geometry.RGBDImage(colour, o3d.t.geometry.Image(o3c.Tensor(cast.depth)))
+        self._reference_pose = cast.pose.copy()
+        self._weak = cast.weak
 
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
-        self._new_model()
+        self._model.reset()
+        self._due.clear()
         self._renew_reference(pose)
+        self._due.clear()  # the first reference of a segment is used at once
+        self._use(self._model.next_result(), self._source.color)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
         self._last_keyframe_pose = None
@@ -403,13 +328,10 @@ class Tracker:
         if dense_pose is None or fitness < cfg.min_fitness:
             # Too little overlap with the reference (a wide jump): raycast the model at the
             # guess instead, as a frame-to-model tracker does every frame, and try once more.
-            assert self._grid is not None and self._source is not None
-            blocks = self._grid.compute_unique_block_coordinates(
-                self._source.depth, self._K, o3c.Tensor(np.linalg.inv(base)), 1000.0, cfg.depth_max,
-                cfg.trunc_voxel_multiplier,
-            )
+            assert self._depth_mm is not None and self._source is not None
             weak = self._weak
-            self._cast_reference(base, blocks, self._source.color)
+            self._use(self._model.cast(self._depth_mm, base), self._source.color)
+            self._since_reference = 0
             if self._weak is None:
                 # The same surfaces seen from a guessed pose pin nothing more (the cast's edges
                 # only seem to): a weak reference stays weak.
@@ -452,6 +374,7 @@ class Tracker:
     def _dense(self, frame: Frame, base: np.ndarray) -> tuple[float, Optional[np.ndarray]]:
         """Dense refinement of ``base`` (T_world_cam) against the reference: (fitness, pose)."""
         cfg = self.config
+        self._catch_up()
         try:
             result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
                 self._source, self._reference, self._K,
@@ -465,7 +388,7 @@ class Tracker:
 
     def _no_depth_step(self, frame: Frame, features: Optional[_FeatureFrame]) -> TrackStep:
         """Too little depth to fuse or to anchor anything: localise by features if possible."""
-        if self._grid is not None:
+        if self._reference is not None:
             guess, inliers = self._feature_guess(features)
             dt = max(frame.timestamp - self._previous_timestamp, 1e-6)
             if guess is not None and self._plausible(self._previous_pose @ guess, dt):
@@ -721,16 +644,19 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefe
     frame_keyframe = np.full(n, -1, dtype=int)
     keyframes: list[Keyframe] = []
     frames = prefetched(dataset, prefetch)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for k, frame in enumerate(tqdm(frames, total=n, desc="tracking", unit="frame", disable=not progress)):
-            step = tracker.track(frame)
-            poses[k] = step.pose
-            statuses.append(step.status)
-            if step.keyframe is not None:
-                keyframes.append(step.keyframe)
-                if on_keyframe is not None:
-                    on_keyframe(step.keyframe)
-            frame_keyframe[k] = keyframes[-1].id if keyframes else -1
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            for k, frame in enumerate(tqdm(frames, total=n, desc="tracking", unit="frame", disable=not progress)):
+                step = tracker.track(frame)
+                poses[k] = step.pose
+                statuses.append(step.status)
+                if step.keyframe is not None:
+                    keyframes.append(step.keyframe)
+                    if on_keyframe is not None:
+                        on_keyframe(step.keyframe)
+                frame_keyframe[k] = keyframes[-1].id if keyframes else -1
+    finally:
+        tracker.close()
     links = []
     for a, b in zip(keyframes, keyframes[1:]):
         T_ab = np.linalg.inv(a.pose) @ b.pose
