@@ -9,7 +9,8 @@ Per frame (online):
    guess against the *reference*: a raycast of the local TSDF tracking model taken at the last
    keyframe. The model is fused and raycast only when the reference is renewed (at every
    keyframe and every ``reference_max_gap`` frames), not at every frame: that was 70 % of the
-   time per frame (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread);
+   time per frame (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread). The
+   model is :mod:`slam.frontend.tracking_model`'s, here or (``model_worker``) on a worker process;
 3. a degeneracy check, once per reference: the translations its surfaces pin with less than
    ``min_conditioning`` of the strongest point-to-plane information (sum of n n^T: the two
    slides in front of a single wall, the one along a corridor) are taken from the feature
@@ -173,7 +174,7 @@ class Tracker:
         # The local TSDF model, fused and raycast here or on a worker process; a renewal asked
         # for after frame k is used from frame k + 1 + reference_delay (slam.frontend.tracking_model).
         self._model = ModelRenewals(self.intrinsics, config, worker=config.model_worker)
-        self._due: collections.deque = collections.deque()  # (frame count it is used from, colour)
+        self._due: collections.deque = collections.deque()  # (index of the frame it is used from, colour)
         self._count = 0  # frames given to track()
         self._depth_mm: Optional[np.ndarray] = None  # the current frame's depth, as the model takes it
         self._rgb: Optional[np.ndarray] = None
