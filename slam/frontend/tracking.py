@@ -299,8 +299,8 @@ class Tracker:
         self._model.reset()
         self._due.clear()
         self._renew_reference(pose)
-        self._due.clear()  # the first reference of a segment is used at once
-        self._use(self._model.next_result(), self._source.color)
+        _, colour = self._due.pop()  # the first reference of a segment is used at once
+        self._use(self._model.next_result(), colour)
         self._remember(frame, features, pose, np.eye(4))
         # A new segment always starts with a keyframe so that loop closure can reconnect it.
         self._last_keyframe_pose = None

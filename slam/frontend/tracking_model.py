@@ -36,6 +36,9 @@ from typing import Optional
 
 import numpy as np
 
+# Open3D is imported inside the functions that use it: the worker process (_serve) moves its
+# stdout aside before anything of Open3D's loads and could print into the replies' stream.
+
 
 @dataclass
 class CastReference:
@@ -275,7 +278,8 @@ def workers_peak_rss_mb() -> float:
     """The peak resident memory (MB) of the live workers this process started, summed (Linux;
     0 where /proc cannot be read)."""
     total = 0.0
-    for worker in list(_started):
+    _started[:] = [worker for worker in _started if worker.alive()]  # a reaped worker's pid may be reused
+    for worker in _started:
         try:
             status = Path(f"/proc/{worker.process.pid}/status").read_text()
         except OSError:
@@ -318,8 +322,9 @@ class ModelRenewals:
 
     def __init__(self, intrinsics, config, worker: bool) -> None:
         self._ready: collections.deque = collections.deque()  # renewals back, not yet taken
-        self._in_flight = 0  # renewals sent to the worker, not yet read back
-        self._expected = 0  # replies the worker owes (renewals and a cast)
+        # Replies the worker owes: the renewals not read back, and a cast while one is awaited
+        # (or was, when the wait was interrupted: close() reads it before handing the worker on).
+        self._expected = 0
         self._local = None if worker else TrackingModel(intrinsics, config)
         self._worker: Optional[_Worker] = None
         if worker:
@@ -335,7 +340,6 @@ class ModelRenewals:
         else:
             while self._expected:
                 self._receive()
-            self._in_flight = 0
             self._worker.send(("reset",))
         self._ready.clear()
 
@@ -345,14 +349,12 @@ class ModelRenewals:
             self._ready.append(self._local.renew(depth_mm, rgb, pose))
         else:
             self._worker.send(("renew", depth_mm, rgb, pose))
-            self._in_flight += 1
             self._expected += 1
 
     def next_result(self) -> CastReference:
         """The oldest renewal not yet taken."""
         if not self._ready:
             self._ready.append(self._receive())
-            self._in_flight -= 1
         return self._ready.popleft()
 
     def cast(self, depth_mm: np.ndarray, pose: np.ndarray) -> CastReference:
@@ -361,9 +363,8 @@ class ModelRenewals:
             return self._local.cast(depth_mm, pose)
         self._worker.send(("cast", depth_mm, pose))
         self._expected += 1
-        while self._in_flight:
+        while self._expected > 1:  # the renewals asked for before it come back first
             self._ready.append(self._receive())
-            self._in_flight -= 1
         return self._receive()
 
     def close(self) -> None:
