@@ -240,6 +240,18 @@ class PoseGraphConfig(_Closed):
     consistency_confidence: float = Field(
         0.99, gt=0, lt=1, description="confidence of the chi-square bound (6 degrees of freedom) of those tests"
     )
+    loop_share_radius: int = Field(
+        0, ge=0,
+        description="loop edges whose two ends are both within this many keyframes of another loop's see the same "
+                    "pair of places, and their errors are correlated (the same surfaces, the same calibration "
+                    "error), not independent: with a radius, each enters the graph with 1/n of its information, "
+                    "n = the loops in that neighbourhood (itself included), so a cluster of n weighs what one of "
+                    "its edges would. The consistency tests and the residual check still use each edge's own "
+                    "accuracy. 0 (default) = every loop counted as independent: measured with 6 on the same "
+                    "verified loops (benchmarks/README.md), it helped the rendered office with an unregistered "
+                    "Kinect (hierarchical 0.118 -> 0.110 m) and the demo, but cost 1-2 % on tum_fr1_rpy and "
+                    "2-7 % on the full rendered office walk",
+    )
 
 
 class MappingConfig(_Closed):

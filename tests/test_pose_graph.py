@@ -16,6 +16,7 @@ from slam.backend.pose_graph import (
     chain_edges,
     edge_residuals,
     graph_poses,
+    loop_shares,
     optimise_keyframes,
     propagate_to_frames,
     read_g2o,
@@ -244,6 +245,48 @@ def test_segment_link_lets_loops_place_a_segment():
     assert np.abs(tracked[:, :3, 3] - truth[:, :3, 3]).max() > 0.3
     assert np.abs(result.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.02
     assert result.pruned_loops == []
+
+
+def test_loop_shares_count_the_loops_between_the_same_places():
+    I = np.eye(4)
+    loops = [LoopEdge(10, 50, I, I), LoopEdge(52, 12, I, I), LoopEdge(13, 55, I, I), LoopEdge(30, 80, I, I)]
+    # (10, 50) ~ (12, 52); (12, 52) ~ both others of the three; (13, 55) is 5 keyframes from (10, 50)
+    np.testing.assert_allclose(loop_shares(loops, 3), [1 / 2, 1 / 3, 1 / 2, 1.0])
+    np.testing.assert_allclose(loop_shares(loops, 0), [1.0] * 4)
+    np.testing.assert_allclose(loop_shares(loops, 100), [1 / 4] * 4)
+    assert len(loop_shares([], 3)) == 0
+
+
+def test_a_cluster_of_loops_with_one_bias_weighs_as_one_loop():
+    """Eight loop edges between one stretch walked out and eight keyframes of it walked back,
+    all 6 cm off the same way (as the unregistered Kinect's corridor edges were): counted as
+    independent they drag the graph to their bias; shared (loop_share_radius) they weigh what
+    one of them does, and the graph stays nearer the truth."""
+    rng = np.random.default_rng(3)
+    n = 40
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    truth[:, 0, 3], truth[:, 1, 3] = 2.0 * np.cos(angles), 2.0 * np.sin(angles)
+    truth[:, :3, :3] = Rotation.from_euler("z", angles[:, None]).as_matrix()
+    # odometry ~2 mm a step: one loop and the chain it closes are about as certain
+    odometry = chain_edges(truth, information_from_points(rng, 3000) * 100)
+    bias = np.eye(4)
+    bias[:3, 3] = [0.06, 0.0, 0.0]
+    cluster = [LoopEdge(2 + k, 30 + k, relative(truth, 2 + k, 30 + k) @ bias, information_from_points(rng, 1500))
+               for k in range(8)]
+    lenient = PoseGraphConfig(loop_consistency="none", max_loop_residual_m=10.0, max_loop_residual_deg=180.0)
+
+    def error(radius: int) -> float:
+        result = optimise_keyframes(truth, odometry, cluster, lenient.model_copy(update={"loop_share_radius": radius}))
+        assert len(result.kept_loops) == len(cluster)
+        return float(np.abs(result.poses[:, :3, 3] - truth[:, :3, 3]).max())
+
+    independent, shared = error(0), error(8)
+    one = float(np.abs(optimise_keyframes(truth, odometry, cluster[:1], lenient).poses[:, :3, 3]
+                       - truth[:, :3, 3]).max())
+    assert independent > 0.03, "eight independent biased loops should bend the graph"
+    assert shared < 0.6 * independent, f"shared {shared:.4f} m vs independent {independent:.4f} m"
+    assert shared <= 1.1 * one, f"the shared cluster {shared:.4f} m pulls further than one of its loops {one:.4f} m"
 
 
 # -- frames ------------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ Open3D's two-pass pruning at the configured distance. At small drift both give t
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -193,14 +194,17 @@ def edge_residuals(graph: _reg.PoseGraph, poses: np.ndarray | None = None) -> np
 # -- optimisation --------------------------------------------------------------------------------
 
 
-def optimise_pose_graph(graph: _reg.PoseGraph, config: PoseGraphConfig | None = None) -> PoseGraphResult:
+def optimise_pose_graph(graph: _reg.PoseGraph, config: PoseGraphConfig | None = None,
+                        shares: dict[tuple[int, int], float] | None = None) -> PoseGraphResult:
     """Optimise ``graph`` (from :func:`build_pose_graph`; not modified) with Open3D's
     Levenberg-Marquardt global optimisation; loop edges whose line-process weight falls below
     ``edge_prune_threshold`` are pruned.
 
     If every edge is already satisfied (residual below 1e-9) the graph is at its global minimum:
     Open3D is skipped and the input poses are returned exactly (Open3D would still perturb them
-    by rounding). Raises ValueError for a disconnected graph (Open3D would silently do nothing)
+    by rounding). ``shares``: per loop ``(i, j)``, the fraction of its information the graph
+    holds (:func:`loop_shares`); the residual check judges each loop by its own, undivided
+    accuracy. Raises ValueError for a disconnected graph (Open3D would silently do nothing)
     or a reference node out of range.
     """
     config = config or PoseGraphConfig()
@@ -244,7 +248,7 @@ def optimise_pose_graph(graph: _reg.PoseGraph, config: PoseGraphConfig | None = 
             reference_node=config.reference_node,
         )
         _reg.global_optimization(work, method, criteria, option)
-        work = _drop_inconsistent_loops(work, method, criteria, option, config)
+        work = _drop_inconsistent_loops(work, method, criteria, option, config, shares or {})
 
     kept_idx = _surviving_edges(graph, work)
     kept, pruned, confidence = [], [], {}
@@ -277,7 +281,10 @@ def optimise_keyframes(
     chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry_edges])
     acceptance = accept_loops(loop_edges, chain, [covariance_of(e.information) for e in loop_edges], config)
     accepted = [loop_edges[k] for k in acceptance.accepted]
-    result = optimise_pose_graph(build_pose_graph(keyframe_poses, odometry_edges, accepted, config), config)
+    shares = loop_shares(accepted, config.loop_share_radius)
+    weighted = [dataclasses.replace(e, information=e.information * s) for e, s in zip(accepted, shares)]
+    graph = build_pose_graph(keyframe_poses, odometry_edges, weighted, config)
+    result = optimise_pose_graph(graph, config, {(e.i, e.j): float(s) for e, s in zip(accepted, shares)})
     result.rejected_loops = {(loop_edges[k].i, loop_edges[k].j): reason for k, reason in acceptance.reasons.items()}
     if loop_edges and not accepted:
         log.warning("none of the %d verified loops is consistent with the odometry: the trajectory is the "
@@ -285,7 +292,24 @@ def optimise_keyframes(
     return result
 
 
-def _drop_inconsistent_loops(work: _reg.PoseGraph, method, criteria, option, config: PoseGraphConfig) -> _reg.PoseGraph:
+def loop_shares(loops: Sequence[LoopEdge], radius: int) -> np.ndarray:
+    """Per loop edge, the share of its information it brings into the graph: 1/n, n = the loop
+    edges (itself included) whose ends are both within ``radius`` keyframes of its own, in either
+    orientation. Edges between the same two places measure the same surfaces with the same
+    calibration and colour-depth errors: counting n of them as independent trusts that pair of
+    places sqrt(n) times further than any one edge (on the rendered office with an unregistered
+    Kinect, 30 edges between one corridor stretch walked out and back were all 6-13 cm off the
+    same way). ``radius`` 0: all ones."""
+    if not loops or radius <= 0:
+        return np.ones(len(loops))
+    ends = np.array([sorted((e.i, e.j)) for e in loops], dtype=np.int64)
+    near = ((np.abs(ends[:, None, 0] - ends[None, :, 0]) <= radius)
+            & (np.abs(ends[:, None, 1] - ends[None, :, 1]) <= radius))
+    return 1.0 / near.sum(axis=1)
+
+
+def _drop_inconsistent_loops(work: _reg.PoseGraph, method, criteria, option, config: PoseGraphConfig,
+                             shares: dict[tuple[int, int], float]) -> _reg.PoseGraph:
     """RTAB-Map's check after optimisation (RGBD/OptimizeMaxError): a kept loop whose residual
     against the optimised poses exceeds ``max_loop_residual_m`` / ``max_loop_residual_deg`` and
     (with calibrated information) ``max_loop_residual_sigmas`` of its own standard deviation disagrees
@@ -303,7 +327,8 @@ def _drop_inconsistent_loops(work: _reg.PoseGraph, method, criteria, option, con
                 continue
             limit_m, limit_deg = config.max_loop_residual_m, config.max_loop_residual_deg
             if config.information == "calibrated":  # point counts are no standard deviation
-                cov = covariance_of(np.asarray(e.information))
+                share = shares.get((int(e.target_node_id), int(e.source_node_id)), 1.0)
+                cov = covariance_of(np.asarray(e.information) / share)
                 sigma_m, sigma_rad = np.sqrt(np.trace(cov[3:, 3:]) / 3), np.sqrt(np.trace(cov[:3, :3]) / 3)
                 limit_m = max(limit_m, config.max_loop_residual_sigmas * sigma_m)
                 limit_deg = max(limit_deg, np.degrees(config.max_loop_residual_sigmas * sigma_rad))
