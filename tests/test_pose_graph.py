@@ -224,14 +224,19 @@ def test_a_moderately_wrong_loop_the_line_process_keeps_is_removed_by_the_residu
     assert len(result.graph.edges) == len(odometry) + len(result.kept_loops)
 
 
+def circle_poses(n: int, radius: float) -> np.ndarray:
+    """n poses on a circle of ``radius`` metres, each turned to follow it."""
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    truth[:, 0, 3], truth[:, 1, 3] = radius * np.cos(angles), radius * np.sin(angles)
+    truth[:, :3, :3] = Rotation.from_euler("z", angles[:, None]).as_matrix()
+    return truth
+
+
 def test_segment_link_lets_loops_place_a_segment():
     """A tracking break with a badly predicted link: correct loops across it must win."""
     rng = np.random.default_rng(4)
-    n = 20
-    truth = np.tile(np.eye(4), (n, 1, 1))
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    truth[:, 0, 3], truth[:, 1, 3] = 1.5 * np.cos(angles), 1.5 * np.sin(angles)
-    truth[:, :3, :3] = Rotation.from_euler("z", angles[:, None]).as_matrix()
+    truth = circle_poses(20, 1.5)
     info = information_from_points(rng, 2000)
     edges = chain_edges(truth, info, segments=[0] * 10 + [1] * 10)
     bad_link = perturb(edges[9].T_ij, rng, 8.0, 0.4)
@@ -263,11 +268,7 @@ def test_a_cluster_of_loops_with_one_bias_weighs_as_one_loop():
     independent they drag the graph to their bias; shared (loop_share_radius) they weigh what
     one of them does, and the graph stays nearer the truth."""
     rng = np.random.default_rng(3)
-    n = 40
-    truth = np.tile(np.eye(4), (n, 1, 1))
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    truth[:, 0, 3], truth[:, 1, 3] = 2.0 * np.cos(angles), 2.0 * np.sin(angles)
-    truth[:, :3, :3] = Rotation.from_euler("z", angles[:, None]).as_matrix()
+    truth = circle_poses(40, 2.0)
     # odometry ~2 mm a step: one loop and the chain it closes are about as certain
     odometry = chain_edges(truth, information_from_points(rng, 3000) * 100)
     bias = np.eye(4)
