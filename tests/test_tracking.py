@@ -262,3 +262,58 @@ def test_two_runs_give_the_same_trajectory(rpy60):
     second = track_dataset(rpy60, TrackingConfig())
     assert np.array_equal(first.frame_poses, second.frame_poses)
     assert first.statuses == second.statuses
+
+
+def test_a_turn_taken_from_the_guess_keeps_the_corridor_walls_fitted():
+    """In a corridor (walls at x = +-1 m, floor at y = 1 m, seen 1-5 m ahead) the slide along z
+    and the rotation come from the feature guess. Turned about the keyframe's origin, the walls
+    ahead swing sideways; the coupling re-solves the pinned x, y for the guess's turn: the
+    point-to-plane cost of the correction is then the least any x, y gives, lower than without it,
+    and the cap bounds how far the position moves for it."""
+    from slam.frontend.tracking import (point_to_plane_information, remap_weak_directions,
+                                        strong_translation_coupling, weak_direction_projector)
+
+    rng = np.random.default_rng(0)
+    z = rng.uniform(1.0, 5.0, 600)
+    side = rng.uniform(-0.8, 0.8, 600)
+    points = np.vstack([np.column_stack([-np.ones(200), side[:200], z[:200]]),
+                        np.column_stack([np.ones(200), side[200:400], z[200:400]]),
+                        np.column_stack([side[400:] * 1.2, np.ones(200), z[400:]])])
+    normals = np.vstack([np.tile([1.0, 0, 0], (200, 1)), np.tile([-1.0, 0, 0], (200, 1)),
+                         np.tile([0, -1.0, 0], (200, 1))])
+    information = point_to_plane_information(points, normals)
+    projector = weak_direction_projector(information, 0.02)
+    coupling = strong_translation_coupling(information, 0.02)
+    assert projector is not None and np.isclose(np.trace(projector[3:, 3:]), 1.0)  # the slide along z
+
+    dense = np.eye(4)
+    dense[:3, 3] = [0.01, -0.005, 0.20]
+    guess = np.eye(4)
+    guess[:3, :3] = cv2.Rodrigues(np.radians([0.5, 2.0, 0.3]).reshape(3, 1))[0]
+    guess[:3, 3] = [0.01, -0.005, 0.28]
+
+    def cost(T: np.ndarray) -> float:  # linearised point-to-plane cost of the correction T @ inv(dense)
+        E = T @ np.linalg.inv(dense)
+        xi = np.concatenate([cv2.Rodrigues(E[:3, :3])[0][:, 0], E[:3, 3]])
+        return float(xi @ information @ xi)
+
+    plain = remap_weak_directions(dense, guess, projector)
+    coupled = remap_weak_directions(dense, guess, projector, coupling, max_coupling_m=1.0)
+    np.testing.assert_allclose(coupled[:3, :3], plain[:3, :3], atol=1e-12)  # the same turn
+    assert coupled[2, 3] == pytest.approx(plain[2, 3], abs=1e-9)  # the same slide
+    assert cost(coupled) < 0.5 * cost(plain)
+    # no other x, y does better (a coarse search around the coupled position)
+    for dx in (-0.004, 0.0, 0.004):
+        for dy in (-0.004, 0.0, 0.004):
+            other = coupled.copy()
+            other[:2, 3] += [dx, dy]
+            assert cost(other) >= cost(coupled) - 1e-9
+    shift = np.linalg.norm(coupled[:3, 3] - plain[:3, 3])
+    assert shift > 0.02  # 2 degrees of yaw swing walls 3 m ahead by ~10 cm
+    capped = remap_weak_directions(dense, guess, projector, coupling, max_coupling_m=0.01)
+    assert np.linalg.norm(capped[:3, 3] - plain[:3, 3]) == pytest.approx(0.01, abs=1e-6)
+    # without a turn there is nothing to follow
+    straight = guess.copy()
+    straight[:3, :3] = np.eye(3)
+    np.testing.assert_allclose(remap_weak_directions(dense, straight, projector, coupling, 1.0),
+                               remap_weak_directions(dense, straight, projector), atol=1e-12)

@@ -47,6 +47,7 @@ from slam.frontend.tracking_model import (  # noqa: F401  (the weak-direction he
     CastReference,
     ModelRenewals,
     point_to_plane_information,
+    strong_translation_coupling,
     surface_samples,
     weak_direction_projector,
 )
@@ -130,12 +131,20 @@ def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> tu
     return np.stack([x, y, z], axis=1), mask
 
 
-def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.ndarray) -> np.ndarray:
+def remap_weak_directions(dense: np.ndarray, guess: np.ndarray, projector: np.ndarray,
+                          coupling: Optional[np.ndarray] = None, max_coupling_m: float = 0.0) -> np.ndarray:
     """``dense`` (T_ref_cur) with its motion along ``projector``'s directions replaced by that of
-    ``guess``: the small left correction E = guess @ inv(dense) is projected and applied."""
+    ``guess``: the small left correction E = guess @ inv(dense) is projected and applied. With
+    ``coupling`` (:func:`strong_translation_coupling`) the translations the surfaces pin follow the
+    rotation taken from the guess, by at most ``max_coupling_m``: the correction turns the pose
+    about the reference's origin, which swings the surfaces ahead off the position they pinned."""
     E = guess @ np.linalg.inv(dense)
     xi = np.concatenate([cv2.Rodrigues(E[:3, :3])[0][:, 0], E[:3, 3]])
     xi = projector @ xi
+    if coupling is not None and max_coupling_m > 0:
+        shift = coupling @ xi[:3]
+        norm = float(np.linalg.norm(shift))
+        xi[3:] += shift * min(1.0, max_coupling_m / norm) if norm > 0 else 0.0
     correction = np.eye(4)
     correction[:3, :3] = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
     correction[:3, 3] = xi[3:]
@@ -181,6 +190,7 @@ class Tracker:
         self._reference: Optional[o3d.t.geometry.RGBDImage] = None
         self._reference_pose = np.eye(4)
         self._weak: Optional[np.ndarray] = None  # projector onto the reference's weak directions
+        self._coupling: Optional[np.ndarray] = None  # how its pinned translations follow a turn
         self._since_reference = 0
         self.references = 0
         self._source: Optional[o3d.t.geometry.RGBDImage] = None
@@ -293,6 +303,7 @@ class Tracker:
         self._reference = o3d.t.geometry.RGBDImage(colour, o3d.t.geometry.Image(o3c.Tensor(cast.depth)))
         self._reference_pose = cast.pose.copy()
         self._weak = cast.weak
+        self._coupling = cast.coupling
 
     def _start_segment(self, frame: Frame, features: Optional[_FeatureFrame], pose: np.ndarray) -> TrackStep:
         self.segment += 1
@@ -330,13 +341,13 @@ class Tracker:
             # Too little overlap with the reference (a wide jump): raycast the model at the
             # guess instead, as a frame-to-model tracker does every frame, and try once more.
             assert self._depth_mm is not None and self._source is not None
-            weak = self._weak
+            weak, coupling = self._weak, self._coupling
             self._use(self._model.cast(self._depth_mm, base), self._source.color)
             self._since_reference = 0
             if self._weak is None:
                 # The same surfaces seen from a guessed pose pin nothing more (the cast's edges
                 # only seem to): a weak reference stays weak.
-                self._weak = weak
+                self._weak, self._coupling = weak, coupling
             fitness, dense_pose = self._dense(frame, base)
 
         pose, status = None, "lost"
@@ -354,7 +365,8 @@ class Tracker:
                 else:
                     inverse_reference = np.linalg.inv(self._reference_pose)
                     candidate = self._reference_pose @ remap_weak_directions(
-                        inverse_reference @ dense_pose, inverse_reference @ base, self._weak
+                        inverse_reference @ dense_pose, inverse_reference @ base, self._weak,
+                        self._coupling, cfg.remap_coupling_max_m,
                     )
                     kind = "degenerate"
             # A dense pose may disagree with an anchored guess whose tracks have gone bad (fast

@@ -46,13 +46,15 @@ class CastReference:
 
     depth: (h, w, 1) float32 in millimetres (0 = no surface); colour: (h, w, 3) uint8, only with
     the hybrid loss; weak: the projector onto the directions its surfaces pin weakly (see
-    :func:`weak_direction_projector`), None when none is.
+    :func:`weak_direction_projector`), None when none is; coupling: with ``weak``, the
+    translation that keeps its surfaces fitted per unit of rotation (:func:`strong_translation_coupling`).
     """
 
     pose: np.ndarray
     depth: np.ndarray
     colour: Optional[np.ndarray]
     weak: Optional[np.ndarray]
+    coupling: Optional[np.ndarray] = None
 
 
 def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -80,6 +82,21 @@ def weak_direction_projector(information: np.ndarray, min_ratio: float) -> Optio
     projector[:3, :3] = np.eye(3)
     projector[3:, 3:] = weak @ weak.T
     return projector
+
+
+def strong_translation_coupling(information: np.ndarray, min_ratio: float) -> np.ndarray:
+    """3x3 C such that, when the pose is turned by a small rotation vector w (applied on the left,
+    about the reference's origin), the translation ``C @ w`` along the strongly pinned directions
+    (those :func:`weak_direction_projector` leaves to the dense step) keeps the surfaces fitted:
+    the minimiser of the point-to-plane cost ``x^T information x`` over those translations with w
+    fixed. Turned about the keyframe's origin, surfaces a few metres ahead swing by w x p; the walls
+    pin the position only once it follows them."""
+    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
+    strong = values >= min_ratio * values[-1] if values[-1] > 0 else np.zeros(3, dtype=bool)
+    if not strong.any():
+        return np.zeros((3, 3))
+    V = vectors[:, strong]
+    return -V @ np.diag(1.0 / values[strong]) @ V.T @ information[3:, :3]
 
 
 def surface_samples(depth_m: np.ndarray, intrinsics, step: int = 4, span: int = 8,
@@ -193,11 +210,15 @@ class TrackingModel:
         depth = cast["depth"].numpy()
         colour = np.clip(cast["color"].numpy(), 0, 255).astype(np.uint8) if hybrid else None
         points, normals = surface_samples(depth.reshape(k.height, k.width) / 1000.0, k)
+        coupling = None
         if len(points) < 6:
             weak = np.eye(6)
         else:
-            weak = weak_direction_projector(point_to_plane_information(points, normals), cfg.min_conditioning)
-        return CastReference(np.array(pose, dtype=np.float64), depth, colour, weak)
+            information = point_to_plane_information(points, normals)
+            weak = weak_direction_projector(information, cfg.min_conditioning)
+            if weak is not None:
+                coupling = strong_translation_coupling(information, cfg.min_conditioning)
+        return CastReference(np.array(pose, dtype=np.float64), depth, colour, weak, coupling)
 
 
 class WorkerError(RuntimeError):
