@@ -120,14 +120,15 @@ class TrackingConfig(_Closed):
     max_speed: float = Field(2.0, gt=0, description="plausible camera speed, m/s")
     max_angular_speed: float = Field(360.0, gt=0, description="plausible rotation rate, deg/s")
     remap_coupling_max_m: float = Field(
-        0.01, ge=0,
+        0.0, ge=0,
         description="on a degenerate frame the rotation comes from the feature guess, applied about the "
-                    "reference's origin, which swings the surfaces ahead off the position they pinned: the "
-                    "pinned translation is re-solved for that rotation from the reference's point-to-plane "
-                    "information, by at most this much (m). Measured (session 12, tracking only, 10 datasets): "
-                    "9 better or level (the demo's frames 0.104 -> 0.091 m, the rendered walks 1-13 % lower, "
-                    "tum_fr1_rpy 0.0346 -> 0.0347), the office walk at 640x480 0.080 -> 0.093; uncapped, "
-                    "that walk went to 0.143. 0 = not re-solved (before session 12)",
+                    "reference's origin, which swings the surfaces ahead off the position they pinned: with "
+                    "this > 0 the pinned translation is re-solved for that rotation from the reference's "
+                    "point-to-plane information, by at most this much (m). Measured at 0.01 (session 12): "
+                    "tracking alone better or level on 9 of 10 datasets (the demo's frames 0.104 -> 0.091 m, "
+                    "the rendered walks 1-13 % lower, tum_fr1_rpy 0.0346 -> 0.0347; the office walk at 640x480 "
+                    "0.080 -> 0.093), but with loop closure mixed: hierarchical on the demo 0.042 -> 0.055 m, on the office walk "
+                    "0.0297 -> 0.0303 m, on the apartment walk 0.085 -> 0.069 m. 0 (default) = not re-solved",
     )
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
