@@ -113,3 +113,26 @@ def test_a_dead_worker_is_an_error_that_says_what_to_do(rpy40):
     assert worker not in tracking_model._idle
     again = track_dataset(rpy40, config)  # a new worker
     assert again.lost_frames == 0
+
+
+def test_a_wall_cast_carries_the_coupling_only_when_the_remap_uses_it():
+    """A single wall 1.5 m ahead is degenerate; the coupling is computed for it with
+    remap_coupling_max_m set, and not at all (None) by default."""
+    from slam.frontend.tracking_model import TrackingModel
+    from slam.types import Intrinsics
+
+    intrinsics = Intrinsics(160, 120, 130.0, 130.0, 79.5, 59.5)
+    depth_mm = np.full((120, 160), 1500, dtype=np.uint16)
+    rgb = np.full((120, 160, 3), 128, dtype=np.uint8)
+    casts = {}
+    for cap in (0.0, 0.01):
+        model = TrackingModel(intrinsics, TrackingConfig(remap_coupling_max_m=cap))
+        model.reset()
+        casts[cap] = model.renew(depth_mm, rgb, np.eye(4))
+    assert casts[0.0].weak is not None and casts[0.01].weak is not None
+    assert casts[0.0].coupling is None
+    coupling = casts[0.01].coupling
+    assert coupling is not None and coupling.shape == (3, 3)
+    # the wall pins only z: a turn is followed along z alone (for a wall centred ahead, hardly at
+    # all: turning about the camera tilts it about its middle; tests/test_tracking.py has the corridor)
+    assert np.all(np.isfinite(coupling)) and np.abs(coupling[:2]).max() < 1e-3

@@ -281,10 +281,11 @@ def optimise_keyframes(
     chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry_edges])
     acceptance = accept_loops(loop_edges, chain, [covariance_of(e.information) for e in loop_edges], config)
     accepted = [loop_edges[k] for k in acceptance.accepted]
-    shares = loop_shares(accepted, config.loop_share_radius)
-    weighted = [dataclasses.replace(e, information=e.information * s) for e, s in zip(accepted, shares)]
-    graph = build_pose_graph(keyframe_poses, odometry_edges, weighted, config)
-    result = optimise_pose_graph(graph, config, {(e.i, e.j): float(s) for e, s in zip(accepted, shares)})
+    shares = {}
+    if config.loop_share_radius:
+        shares = {(e.i, e.j): float(s) for e, s in zip(accepted, loop_shares(accepted, config.loop_share_radius))}
+        accepted = [dataclasses.replace(e, information=e.information * shares[(e.i, e.j)]) for e in accepted]
+    result = optimise_pose_graph(build_pose_graph(keyframe_poses, odometry_edges, accepted, config), config, shares)
     result.rejected_loops = {(loop_edges[k].i, loop_edges[k].j): reason for k, reason in acceptance.reasons.items()}
     if loop_edges and not accepted:
         log.warning("none of the %d verified loops is consistent with the odometry: the trajectory is the "

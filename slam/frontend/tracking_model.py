@@ -46,8 +46,9 @@ class CastReference:
 
     depth: (h, w, 1) float32 in millimetres (0 = no surface); colour: (h, w, 3) uint8, only with
     the hybrid loss; weak: the projector onto the directions its surfaces pin weakly (see
-    :func:`weak_direction_projector`), None when none is; coupling: with ``weak``, the
-    translation that keeps its surfaces fitted per unit of rotation (:func:`strong_translation_coupling`).
+    :func:`weak_direction_projector`), None when none is; coupling: with ``weak`` and
+    ``remap_coupling_max_m`` set, the translation that keeps its surfaces fitted per unit of
+    rotation (:func:`strong_translation_coupling`), else None.
     """
 
     pose: np.ndarray
@@ -216,7 +217,7 @@ class TrackingModel:
         else:
             information = point_to_plane_information(points, normals)
             weak = weak_direction_projector(information, cfg.min_conditioning)
-            if weak is not None:
+            if weak is not None and cfg.remap_coupling_max_m > 0:  # only the remap uses it
                 coupling = strong_translation_coupling(information, cfg.min_conditioning)
         return CastReference(np.array(pose, dtype=np.float64), depth, colour, weak, coupling)
 
