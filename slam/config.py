@@ -132,6 +132,14 @@ class TrackingConfig(_Closed):
     )
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
+    degenerate_max_guess_translation: float = Field(
+        0.0, ge=0,
+        description="on a degenerate frame (the reference pins some directions weakly) the dense result "
+                    "may differ from the guess by at most this (m), else the guess is the pose (status "
+                    "features); 0: max_guess_translation, as on any frame. 0.02 cut the tracked steps more "
+                    "than 2 cm off on the rendered walks by a third to a half, but with loop closure it was "
+                    "mixed (benchmarks/README.md), so it is off",
+    )
     min_conditioning: float = Field(
         0.02, ge=0, lt=1,
         description="a translation the reference's surfaces pin with less than this fraction of "

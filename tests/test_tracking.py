@@ -317,3 +317,35 @@ def test_a_turn_taken_from_the_guess_keeps_the_corridor_walls_fitted():
     straight[:3, :3] = np.eye(3)
     np.testing.assert_allclose(remap_weak_directions(dense, straight, projector, coupling, 1.0),
                                remap_weak_directions(dense, straight, projector), atol=1e-12)
+
+
+def test_a_dense_step_that_leaves_the_guess_on_a_degenerate_frame_can_be_refused(monkeypatch):
+    """On a degenerate frame the dense step's strong directions are kept. When they jump (here 5 cm
+    towards the wall on frame 10, injected into the dense result), the default agreement of 10 cm
+    keeps the jump; with ``degenerate_max_guess_translation`` at 2 cm that frame takes the
+    guess's pose instead (status features) and stays on the truth."""
+    from slam.config import SlamConfig
+    from slam.frontend.tracking import Tracker
+    from slam.pipeline import prepare
+
+    prepare(SlamConfig())
+    dense = Tracker._dense
+
+    def jumping(self, frame, base):
+        fitness, pose = dense(self, frame, base)
+        if frame.index == 10 and pose is not None:
+            pose = pose.copy()
+            pose[:3, 3] += pose[:3, 2] * 0.05  # along the optical axis: a direction the wall pins
+        return fitness, pose
+
+    monkeypatch.setattr(Tracker, "_dense", jumping)
+    clip = WallClip(n=16)
+    error, status = {}, {}
+    for limit in (0.0, 0.02):
+        out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0,
+                                                 degenerate_max_guess_translation=limit))
+        assert out.lost_frames == 0, out.counts
+        status[limit] = out.statuses[10]
+        error[limit] = float(np.linalg.norm(out.frame_poses[10][:3, 3] - clip.poses[10][:3, 3]))
+    assert status[0.0] == "degenerate" and error[0.0] > 0.04, (status, error)
+    assert status[0.02] == "features" and error[0.02] < 0.01, (status, error)

@@ -371,9 +371,10 @@ class Tracker:
                     kind = "degenerate"
             # A dense pose may disagree with an anchored guess whose tracks have gone bad (fast
             # turns): it is kept if it agrees with the chained guess instead.
+            limit = cfg.degenerate_max_guess_translation if kind == "degenerate" else 0.0
             if (candidate is not None and self._plausible(candidate, dt)
-                    and (guess is None or self._agrees(candidate, base)
-                         or (anchored is not None and self._agrees(candidate, chained)))):
+                    and (guess is None or self._agrees(candidate, base, limit)
+                         or (anchored is not None and self._agrees(candidate, chained, limit)))):
                 pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
@@ -429,10 +430,10 @@ class Tracker:
         step = self._start_segment(frame, features, predicted)
         return TrackStep(frame.index, step.pose, "new_segment", step.segment, fitness, inliers)
 
-    def _agrees(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def _agrees(self, a: np.ndarray, b: np.ndarray, max_translation: float = 0.0) -> bool:
         delta = np.linalg.inv(a) @ b
         return (
-            np.linalg.norm(delta[:3, 3]) <= self.config.max_guess_translation
+            np.linalg.norm(delta[:3, 3]) <= (max_translation or self.config.max_guess_translation)
             and rotation_angle_deg(delta[:3, :3]) <= self.config.max_guess_rotation
         )
 
