@@ -154,6 +154,22 @@ def cached_tracking(dataset, config, cache: Path | None, name: str, timings: dic
     return tracking
 
 
+def dataset_folder(spec: str, out: Path, width: int, height: int, overrides: list[str],
+                   seed: int = 0) -> tuple[Path, list[str]]:
+    """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at width x height
+    into ``out`` (tracked at full resolution at 320x240 or less: ``SMALL_RENDER_OVERRIDES`` first,
+    as the demo does), else a folder (a path, or a name under the data folder) with ``overrides``
+    as they are."""
+    if parse_synthetic(spec):
+        folder = render_synthetic(spec, out, width, height, seed=seed)
+        if width <= 320:
+            from slam.synth import SMALL_RENDER_OVERRIDES
+
+            return folder, [*SMALL_RENDER_OVERRIDES, *overrides]
+        return folder, list(overrides)
+    return (Path(spec) if Path(spec).is_dir() else data_dir() / spec), list(overrides)
+
+
 def dataset_at_320x240(spec: str, out: Path, overrides: list[str]) -> tuple[Path, list[str]]:
     """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at 320x240 into
     ``out`` and tracked at full resolution (``SMALL_RENDER_OVERRIDES`` first, as the demo does),

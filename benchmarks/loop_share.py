@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, data_dir, machine_line, parse_synthetic, render_synthetic  # noqa: E402
+from _common import commit, dataset_folder, machine_line  # noqa: E402
 
 
 def main() -> None:
@@ -40,7 +40,6 @@ def main() -> None:
     from slam.frontend.tracking import rotation_angle_deg
     from slam.io import open_dataset
     from slam.pipeline import describe, find_loops, keyframe_features, new_verifier, odometry_edges, prepare, track
-    from slam.synth import SMALL_RENDER_OVERRIDES
     from slam.types import Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -51,13 +50,7 @@ def main() -> None:
     print("| dataset | radius | " + " | ".join(f"{m} ATE (m) / kept / false kept" for m in modes) + " |")
     print("|---|---|---|---|---|")
     for spec in args.datasets:
-        overrides = list(args.overrides)
-        if parse_synthetic(spec):
-            folder = render_synthetic(spec, out / "data", width, height)
-            if width <= 320:
-                overrides = [*SMALL_RENDER_OVERRIDES, *overrides]
-        else:
-            folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
+        folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides)
         config = load_config(None, overrides)
         dataset = open_dataset(folder, config.dataset)
         prepare(config)

@@ -1,0 +1,133 @@
+"""How far loop closure could take the ATE: the same tracking optimised with exact loops.
+
+Per dataset (default config plus --set overrides; rendered 320x240 data tracked at full
+resolution, as the demo does), one tracking and one description, then ATE RMSE over every frame
+after optimising the keyframe graph (the pipeline's own `optimise_keyframes`) with:
+
+- ``none``: no loop;
+- ``every ground-truth pair, exact``: a loop at every ground-truth loop pair (overlapping
+  views, :func:`slam.eval.loops.ground_truth_loops`) with its exact relative pose at the
+  verifier's information (``verify.edge_sigma_*``): the floor no loop detector goes below,
+  set by the stretches of the walk that are never revisited;
+- per mode, ``candidates, exact``: the mode's candidates that are ground-truth pairs, exact
+  (a perfect verifier with no budget); ``first N, exact``: the same among the first N of the
+  verification order (``verify.order``);
+- per mode, ``verified``: the loops the pipeline verifies (``slam.pipeline.find_loops``,
+  at most N candidates, no time budget, so repeatable) and ``the true ones of those, exact``: the
+  verified edges within 10 cm / 5 deg of the ground truth, with exact relative poses (a false
+  edge made exact would be a constraint no verifier gives), which tells whether the loops'
+  errors or their places bound the ATE.
+
+Exact loops are consistent, so they skip the consistency check (``loop_consistency=none``,
+whose largest-clique search over a thousand mutually consistent loops does not finish).
+
+    python benchmarks/loop_floor.py synth:office:1538 --size 320x240 --n 150
+    python benchmarks/loop_floor.py tum_fr1_rpy
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import commit, dataset_folder, machine_line  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="+")
+    parser.add_argument("--size", default="640x480", help="render size of synthetic scenes")
+    parser.add_argument("--seed", type=int, default=0, help="render seed of synthetic scenes")
+    parser.add_argument("--n", type=int, default=150, help="candidates verified per mode (first N of the order)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
+    args = parser.parse_args()
+
+    from slam.backend.pose_graph import optimise_keyframes, propagate_to_frames
+    from slam.compare import _loop_ground_truth
+    from slam.config import load_config
+    from slam.eval.metrics import absolute_trajectory_error
+    from slam.frontend.loops import detect_loops
+    from slam.frontend.tracking import rotation_angle_deg
+    from slam.io import open_dataset
+    from slam.pipeline import (describe, find_loops, keyframe_features, new_verifier, odometry_edges, prepare,
+                               select_for_verification, track)
+    from slam.types import LoopEdge, Trajectory
+
+    print(machine_line(), f"commit {commit()}", flush=True)
+    out = args.out or Path(tempfile.mkdtemp(prefix="loop_floor-"))
+    width, height = (int(v) for v in args.size.split("x"))
+    modes = ("retrieval", "bow", "hierarchical")
+    print("| dataset | loops | pairs | ATE RMSE (m) |")
+    print("|---|---|---|---|")
+    for spec in args.datasets:
+        folder, overrides = dataset_folder(spec, out / "data", width, height,
+                                           [*args.overrides, "verify.budget_s=0", f"verify.max_candidates={args.n}"],
+                                           seed=args.seed)
+        config = load_config(None, overrides)
+        dataset = open_dataset(folder, config.dataset)
+        prepare(config)
+        features = keyframe_features(config)
+        verified = {}
+        try:
+            tracking = track(dataset, config, False, {}, features)
+            descriptors = describe(tracking.keyframes, config, out / "cache" / spec.replace(":", "_"), False, {},
+                                   features)
+            verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+            candidates = {}
+            for mode in modes:
+                mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
+                candidates[mode] = detect_loops(mode, tracking.keyframes, descriptors, mode_config.loops).candidates
+                verified[mode], _ = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
+                                               {"tracking": 0.0})
+        finally:
+            features.close()
+        truth = _loop_ground_truth(dataset, tracking, config)
+        if truth is None:
+            raise SystemExit(f"{spec}: no ground truth to judge by")
+        G = dataset.frame_poses
+        frame_of = [kf.frame_index for kf in tracking.keyframes]
+        odometry = odometry_edges(tracking, config.pose_graph)
+        keyframe_poses = np.array([kf.pose for kf in tracking.keyframes])
+        gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], G[dataset.has_ground_truth])
+        sigma_m, sigma_rad = config.verify.edge_sigma_m, np.radians(config.verify.edge_sigma_deg)
+        information = np.diag([1 / sigma_rad**2] * 3 + [1 / sigma_m**2] * 3)
+        exact_graph = config.pose_graph.model_copy(update={"loop_consistency": "none"})
+
+        def exact(pairs) -> list:
+            return [LoopEdge(i, j, np.linalg.inv(G[frame_of[i]]) @ G[frame_of[j]], information) for i, j in pairs]
+
+        def ate(loops, pose_graph) -> float:
+            result = optimise_keyframes(keyframe_poses, odometry, loops, pose_graph)
+            frames = propagate_to_frames(tracking.frame_poses, tracking.frame_keyframe, keyframe_poses, result.poses)
+            return absolute_trajectory_error(Trajectory(tracking.timestamps, frames), gt).stats.rmse
+
+        def is_false(edge) -> bool:  # more than 10 cm / 5 deg off the ground truth, as compare counts
+            error = np.linalg.inv(np.linalg.inv(G[frame_of[edge.i]]) @ G[frame_of[edge.j]]) @ edge.T_ij
+            return bool(np.linalg.norm(error[:3, 3]) > 0.10 or rotation_angle_deg(error[:3, :3]) > 5.0)
+
+        def row(what: str, pairs: int, value: float) -> None:
+            print(f"| {spec} | {what} | {pairs} | {value:.4f} |", flush=True)
+
+        gt_pairs = set(truth.pairs)
+        row("none", 0, ate([], config.pose_graph))
+        row("every ground-truth pair, exact", len(gt_pairs), ate(exact(sorted(gt_pairs)), exact_graph))
+        for mode in modes:
+            order = select_for_verification(candidates[mode], len(candidates[mode]), config.verify.suppression_radius,
+                                            config.verify.order)
+            for what, chosen in (("candidates", order), (f"first {args.n}", order[:args.n])):
+                hits = sorted({(min(c.i, c.j), max(c.i, c.j)) for c in chosen} & gt_pairs)
+                row(f"{mode}: {what} that are ground-truth pairs, exact", len(hits), ate(exact(hits), exact_graph))
+            edges = verified[mode]
+            row(f"{mode}: verified (of the first {args.n})", len(edges), ate(edges, config.pose_graph))
+            true = [(e.i, e.j) for e in edges if not is_false(e)]
+            row(f"{mode}: the true ones of those, exact", len(true), ate(exact(true), exact_graph))
+
+
+if __name__ == "__main__":
+    main()
