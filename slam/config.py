@@ -137,8 +137,8 @@ class TrackingConfig(_Closed):
         description="on a degenerate frame (the reference pins some directions weakly) the dense result "
                     "may differ from the guess by at most this (m), else the guess is the pose (status "
                     "features); 0: max_guess_translation, as on any frame. 0.02 cut the tracked steps more "
-                    "than 2 cm off on the rendered walks by a third to a half, but with loop closure it was "
-                    "mixed (benchmarks/README.md), so it is off",
+                    "than 2 cm off by a quarter to two thirds on 8 of 9 rendered walks, but with loop closure "
+                    "it was mixed (benchmarks/README.md), so it is off",
     )
     min_conditioning: float = Field(
         0.02, ge=0, lt=1,

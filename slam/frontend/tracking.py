@@ -370,7 +370,8 @@ class Tracker:
                     )
                     kind = "degenerate"
             # A dense pose may disagree with an anchored guess whose tracks have gone bad (fast
-            # turns): it is kept if it agrees with the chained guess instead.
+            # turns): it is kept if it agrees with the chained guess instead. On a degenerate frame
+            # the agreement may be tighter (the strong directions of a dense step can slide too).
             limit = cfg.degenerate_max_guess_translation if kind == "degenerate" else 0.0
             if (candidate is not None and self._plausible(candidate, dt)
                     and (guess is None or self._agrees(candidate, base, limit)
