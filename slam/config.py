@@ -132,13 +132,13 @@ class TrackingConfig(_Closed):
     )
     max_guess_translation: float = Field(0.10, gt=0, description="dense result may differ from the feature guess by this (m)")
     max_guess_rotation: float = Field(5.0, gt=0, description="... and by this (deg)")
-    degenerate_max_guess_translation: float = Field(
+    degenerate_max_reprojection_px: float = Field(
         0.0, ge=0,
-        description="on a degenerate frame (the reference pins some directions weakly) the dense result "
-                    "may differ from the guess by at most this (m), else the guess is the pose (status "
-                    "features); 0: max_guess_translation, as on any frame. 0.02 cut the tracked steps more "
-                    "than 2 cm off by a quarter to two thirds on 8 of 9 rendered walks, but with loop closure "
-                    "it was mixed (benchmarks/README.md), so it is off",
+        description="on a degenerate frame with an anchored guess, the dense result must reproject the "
+                    "anchor's feature tracks within this many pixels (RMS) of the guess's own error, else "
+                    "the guess is the pose (status features); 0: no such check. At 5 px tracking alone was "
+                    "better on every rendered walk it changed (tum_fr1_rpy and the 640x480 office walk "
+                    "unchanged), but with loop closure mixed (benchmarks/README.md), so it is off",
     )
     min_conditioning: float = Field(
         0.02, ge=0, lt=1,

@@ -322,8 +322,9 @@ def test_a_turn_taken_from_the_guess_keeps_the_corridor_walls_fitted():
 def test_a_dense_step_that_leaves_the_guess_on_a_degenerate_frame_can_be_refused(monkeypatch):
     """On a degenerate frame the dense step's strong directions are kept. When they jump (here 5 cm
     towards the wall on frame 10, injected into the dense result), the default agreement of 10 cm
-    keeps the jump; with ``degenerate_max_guess_translation`` at 2 cm that frame takes the
-    guess's pose instead (status features) and stays on the truth."""
+    keeps the jump; with ``degenerate_max_reprojection_px`` at 1 px (the jumped pose reprojects
+    the anchor's feature tracks worse than the guess) that frame takes the guess's pose instead
+    (status features) and stays on the truth."""
     from slam.config import SlamConfig
     from slam.frontend.tracking import Tracker
     from slam.pipeline import prepare
@@ -341,11 +342,10 @@ def test_a_dense_step_that_leaves_the_guess_on_a_degenerate_frame_can_be_refused
     monkeypatch.setattr(Tracker, "_dense", jumping)
     clip = WallClip(n=16)
     error, status = {}, {}
-    for limit in (0.0, 0.02):
-        out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0,
-                                                 degenerate_max_guess_translation=limit))
+    for name, option in (("off", {}), ("reprojection", {"degenerate_max_reprojection_px": 1.0})):
+        out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, **option))
         assert out.lost_frames == 0, out.counts
-        status[limit] = out.statuses[10]
-        error[limit] = float(np.linalg.norm(out.frame_poses[10][:3, 3] - clip.poses[10][:3, 3]))
-    assert status[0.0] == "degenerate" and error[0.0] > 0.04, (status, error)
-    assert status[0.02] == "features" and error[0.02] < 0.01, (status, error)
+        status[name] = out.statuses[10]
+        error[name] = float(np.linalg.norm(out.frame_poses[10][:3, 3] - clip.poses[10][:3, 3]))
+    assert status["off"] == "degenerate" and error["off"] > 0.04, (status, error)
+    assert status["reprojection"] == "features" and error["reprojection"] < 0.01, (status, error)

@@ -371,11 +371,15 @@ class Tracker:
                     kind = "degenerate"
             # A dense pose may disagree with an anchored guess whose tracks have gone bad (fast
             # turns): it is kept if it agrees with the chained guess instead. On a degenerate frame
-            # the agreement may be tighter (the strong directions of a dense step can slide too).
-            limit = cfg.degenerate_max_guess_translation if kind == "degenerate" else 0.0
+            # the dense step's strong directions can slide too: optionally it must also explain the
+            # anchor's feature tracks nearly as well as the guess does.
+            if (candidate is not None and kind == "degenerate" and anchored is not None
+                    and cfg.degenerate_max_reprojection_px > 0
+                    and self._track_error(candidate) > self._track_error(anchored) + cfg.degenerate_max_reprojection_px):
+                candidate = None
             if (candidate is not None and self._plausible(candidate, dt)
-                    and (guess is None or self._agrees(candidate, base, limit)
-                         or (anchored is not None and self._agrees(candidate, chained, limit)))):
+                    and (guess is None or self._agrees(candidate, base)
+                         or (anchored is not None and self._agrees(candidate, chained)))):
                 pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
@@ -431,10 +435,20 @@ class Tracker:
         step = self._start_segment(frame, features, predicted)
         return TrackStep(frame.index, step.pose, "new_segment", step.segment, fitness, inliers)
 
-    def _agrees(self, a: np.ndarray, b: np.ndarray, max_translation: float = 0.0) -> bool:
+    def _track_error(self, pose: np.ndarray) -> float:
+        """RMS reprojection error (px) of the anchor's inlier tracks in the current frame if the
+        camera were at ``pose`` (T_world_cam)."""
+        anchor = self._anchor_next
+        T = np.linalg.inv(pose) @ anchor.pose
+        p = anchor.points @ T[:3, :3].T + T[:3, 3]
+        K = self.intrinsics
+        uv = np.column_stack([K.fx * p[:, 0] / p[:, 2] + K.cx, K.fy * p[:, 1] / p[:, 2] + K.cy])
+        return float(np.sqrt(np.mean(np.sum((uv - anchor.uv) ** 2, axis=1))))
+
+    def _agrees(self, a: np.ndarray, b: np.ndarray) -> bool:
         delta = np.linalg.inv(a) @ b
         return (
-            np.linalg.norm(delta[:3, 3]) <= (max_translation or self.config.max_guess_translation)
+            np.linalg.norm(delta[:3, 3]) <= self.config.max_guess_translation
             and rotation_angle_deg(delta[:3, :3]) <= self.config.max_guess_rotation
         )
 
