@@ -442,7 +442,8 @@ class Tracker:
         T = np.linalg.inv(pose) @ anchor.pose
         p = anchor.points @ T[:3, :3].T + T[:3, 3]
         K = self.intrinsics
-        uv = np.column_stack([K.fx * p[:, 0] / p[:, 2] + K.cx, K.fy * p[:, 1] / p[:, 2] + K.cy])
+        z = np.maximum(p[:, 2], 1e-6)  # a point behind the camera counts as far off, not as a warning
+        uv = np.column_stack([K.fx * p[:, 0] / z + K.cx, K.fy * p[:, 1] / z + K.cy])
         return float(np.sqrt(np.mean(np.sum((uv - anchor.uv) ** 2, axis=1))))
 
     def _agrees(self, a: np.ndarray, b: np.ndarray) -> bool:
