@@ -154,6 +154,22 @@ def cached_tracking(dataset, config, cache: Path | None, name: str, timings: dic
     return tracking
 
 
+def optimised_ate(tracking, odometry, loops, pose_graph, gt) -> tuple:
+    """(ATE RMSE over every tracked frame, the PoseGraphResult) after optimising the keyframe graph with ``loops``
+    (``slam.backend.pose_graph.optimise_keyframes``, the pipeline's own call), the frames moved
+    with their keyframes; ``gt`` a Trajectory of the ground truth."""
+    import numpy as np
+
+    from slam.backend.pose_graph import optimise_keyframes, propagate_to_frames
+    from slam.eval.metrics import absolute_trajectory_error
+    from slam.types import Trajectory
+
+    keyframe_poses = np.array([kf.pose for kf in tracking.keyframes])
+    result = optimise_keyframes(keyframe_poses, odometry, loops, pose_graph)
+    frames = propagate_to_frames(tracking.frame_poses, tracking.frame_keyframe, keyframe_poses, result.poses)
+    return absolute_trajectory_error(Trajectory(tracking.timestamps, frames), gt).stats.rmse, result
+
+
 def dataset_folder(spec: str, out: Path, width: int, height: int, overrides: list[str],
                    seed: int = 0) -> tuple[Path, list[str]]:
     """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at width x height
@@ -174,8 +190,4 @@ def dataset_at_320x240(spec: str, out: Path, overrides: list[str]) -> tuple[Path
     """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at 320x240 into
     ``out`` and tracked at full resolution (``SMALL_RENDER_OVERRIDES`` first, as the demo does),
     else a folder (a path, or a name under the data folder) with ``overrides`` as they are."""
-    from slam.synth import SMALL_RENDER_OVERRIDES
-
-    if parse_synthetic(spec):
-        return render_synthetic(spec, out, 320, 240), [*SMALL_RENDER_OVERRIDES, *overrides]
-    return (Path(spec) if Path(spec).is_dir() else data_dir() / spec), list(overrides)
+    return dataset_folder(spec, out, 320, 240, overrides)

@@ -14,7 +14,7 @@ after optimising the keyframe graph (the pipeline's own `optimise_keyframes`) wi
   verification order (``verify.order``);
 - per mode, ``verified``: the loops the pipeline verifies (``slam.pipeline.find_loops``,
   at most N candidates, no time budget, so repeatable) and ``the true ones of those, exact``: the
-  verified edges within 10 cm / 5 deg of the ground truth, with exact relative poses (a false
+  verified edges within `loop_eval.edge_max_error_*` (10 cm / 5 deg) of the ground truth, with exact relative poses (a false
   edge made exact would be a constraint no verifier gives), which tells whether the loops'
   errors or their places bound the ATE.
 
@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, dataset_folder, machine_line  # noqa: E402
+from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa: E402
 
 
 def main() -> None:
@@ -48,15 +48,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
     args = parser.parse_args()
 
-    from slam.backend.pose_graph import optimise_keyframes, propagate_to_frames
     from slam.compare import _loop_ground_truth
     from slam.config import load_config
-    from slam.eval.metrics import absolute_trajectory_error
-    from slam.frontend.loops import detect_loops
-    from slam.frontend.tracking import rotation_angle_deg
     from slam.io import open_dataset
-    from slam.pipeline import (describe, find_loops, keyframe_features, new_verifier, odometry_edges, prepare,
-                               select_for_verification, track)
+    from slam.pipeline import (describe, false_edges, find_loops, keyframe_features, new_verifier, odometry_edges,
+                               prepare, relative_pose_errors, select_for_verification, track)
     from slam.types import LoopEdge, Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -82,9 +78,9 @@ def main() -> None:
             candidates = {}
             for mode in modes:
                 mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
-                candidates[mode] = detect_loops(mode, tracking.keyframes, descriptors, mode_config.loops).candidates
-                verified[mode], _ = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
-                                               {"tracking": 0.0})
+                verified[mode], report = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
+                                                    {"tracking": 0.0})
+                candidates[mode] = report.get("candidate_list", [])
         finally:
             features.close()
         truth = _loop_ground_truth(dataset, tracking, config)
@@ -93,7 +89,6 @@ def main() -> None:
         G = dataset.frame_poses
         frame_of = [kf.frame_index for kf in tracking.keyframes]
         odometry = odometry_edges(tracking, config.pose_graph)
-        keyframe_poses = np.array([kf.pose for kf in tracking.keyframes])
         gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], G[dataset.has_ground_truth])
         sigma_m, sigma_rad = config.verify.edge_sigma_m, np.radians(config.verify.edge_sigma_deg)
         information = np.diag([1 / sigma_rad**2] * 3 + [1 / sigma_m**2] * 3)
@@ -103,13 +98,7 @@ def main() -> None:
             return [LoopEdge(i, j, np.linalg.inv(G[frame_of[i]]) @ G[frame_of[j]], information) for i, j in pairs]
 
         def ate(loops, pose_graph) -> float:
-            result = optimise_keyframes(keyframe_poses, odometry, loops, pose_graph)
-            frames = propagate_to_frames(tracking.frame_poses, tracking.frame_keyframe, keyframe_poses, result.poses)
-            return absolute_trajectory_error(Trajectory(tracking.timestamps, frames), gt).stats.rmse
-
-        def is_false(edge) -> bool:  # more than 10 cm / 5 deg off the ground truth, as compare counts
-            error = np.linalg.inv(np.linalg.inv(G[frame_of[edge.i]]) @ G[frame_of[edge.j]]) @ edge.T_ij
-            return bool(np.linalg.norm(error[:3, 3]) > 0.10 or rotation_angle_deg(error[:3, :3]) > 5.0)
+            return optimised_ate(tracking, odometry, loops, pose_graph, gt)[0]
 
         def row(what: str, pairs: int, value: float) -> None:
             print(f"| {spec} | {what} | {pairs} | {value:.4f} |", flush=True)
@@ -125,7 +114,9 @@ def main() -> None:
                 row(f"{mode}: {what} that are ground-truth pairs, exact", len(hits), ate(exact(hits), exact_graph))
             edges = verified[mode]
             row(f"{mode}: verified (of the first {args.n})", len(edges), ate(edges, config.pose_graph))
-            true = [(e.i, e.j) for e in edges if not is_false(e)]
+            false = false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in edges}, tracking.keyframes,
+                                                     dataset), config)
+            true = [(e.i, e.j) for e in edges if (e.i, e.j) not in false]
             row(f"{mode}: the true ones of those, exact", len(true), ate(exact(true), exact_graph))
 
 

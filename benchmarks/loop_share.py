@@ -19,10 +19,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, dataset_folder, machine_line  # noqa: E402
+from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa: E402
 
 
 def main() -> None:
@@ -34,12 +33,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
     args = parser.parse_args()
 
-    from slam.backend.pose_graph import optimise_keyframes, propagate_to_frames
     from slam.config import load_config
-    from slam.eval.metrics import absolute_trajectory_error
-    from slam.frontend.tracking import rotation_angle_deg
     from slam.io import open_dataset
-    from slam.pipeline import describe, find_loops, keyframe_features, new_verifier, odometry_edges, prepare, track
+    from slam.pipeline import (describe, false_edges, find_loops, keyframe_features, new_verifier, odometry_edges,
+                               prepare, relative_pose_errors, track)
     from slam.types import Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -68,25 +65,17 @@ def main() -> None:
         finally:
             features.close()
         odometry = odometry_edges(tracking, config.pose_graph)
-        keyframe_poses = np.array([kf.pose for kf in tracking.keyframes])
         gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
-
-        def is_false(edge) -> bool:
-            i, j = (tracking.keyframes[k].frame_index for k in (edge.i, edge.j))
-            error = np.linalg.inv(np.linalg.inv(dataset.frame_poses[i]) @ dataset.frame_poses[j]) @ edge.T_ij
-            return bool(np.linalg.norm(error[:3, 3]) > 0.10 or rotation_angle_deg(error[:3, :3]) > 5.0)
+        false = {mode: false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in loops[mode]},
+                                                        tracking.keyframes, dataset), config) for mode in modes}
 
         for radius in radii:
             pose_graph = config.pose_graph.model_copy(update={"loop_share_radius": radius})
             cells = []
             for mode in modes:
-                result = optimise_keyframes(keyframe_poses, odometry, loops[mode], pose_graph)
-                frames = propagate_to_frames(tracking.frame_poses, tracking.frame_keyframe, keyframe_poses,
-                                             result.poses)
-                ate = absolute_trajectory_error(Trajectory(tracking.timestamps, frames), gt).stats.rmse
+                ate, result = optimised_ate(tracking, odometry, loops[mode], pose_graph, gt)
                 kept = set(result.kept_loops)
-                false_kept = sum((e.i, e.j) in kept and is_false(e) for e in loops[mode])
-                cells.append(f"{ate:.4f} / {len(kept)} / {false_kept}")
+                cells.append(f"{ate:.4f} / {len(kept)} / {len(kept & false[mode])}")
             print(f"| {spec} | {radius} | " + " | ".join(cells) + " |", flush=True)
 
 
