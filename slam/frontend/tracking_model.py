@@ -66,6 +66,15 @@ def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.nd
     return J.T @ J
 
 
+def _translation_directions(information: np.ndarray, min_ratio: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending) and eigenvectors of the translation block of ``information``, and
+    which of them the surfaces pin strongly (at least ``min_ratio`` of the strongest; none when
+    nothing is pinned at all)."""
+    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
+    strong = values >= min_ratio * values[-1] if values[-1] > 0 else np.zeros(3, dtype=bool)
+    return values, vectors, strong
+
+
 def weak_direction_projector(information: np.ndarray, min_ratio: float) -> Optional[np.ndarray]:
     """Projector (6x6, on (rotation vector, translation)) onto the translations whose
     point-to-plane information (the translation block, sum of n n^T) is below ``min_ratio`` of
@@ -73,10 +82,10 @@ def weak_direction_projector(information: np.ndarray, min_ratio: float) -> Optio
     leaves its two in-plane slides (and the turn about its normal, which the translation block
     does not show: so the rotation too comes from the guess once the surfaces are degenerate),
     a corridor (two parallel walls and a floor) the slide along it."""
-    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
+    values, vectors, strong = _translation_directions(information, min_ratio)
     if values[-1] <= 0:
         return np.eye(6)
-    weak = vectors[:, values < min_ratio * values[-1]]
+    weak = vectors[:, ~strong]
     if weak.shape[1] == 0:
         return None
     projector = np.zeros((6, 6))
@@ -92,8 +101,7 @@ def strong_translation_coupling(information: np.ndarray, min_ratio: float) -> np
     the minimiser of the point-to-plane cost ``x^T information x`` over those translations with w
     fixed. Turned about the keyframe's origin, surfaces a few metres ahead swing by w x p; the walls
     pin the position only once it follows them."""
-    values, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
-    strong = values >= min_ratio * values[-1] if values[-1] > 0 else np.zeros(3, dtype=bool)
+    values, vectors, strong = _translation_directions(information, min_ratio)
     if not strong.any():
         return np.zeros((3, 3))
     V = vectors[:, strong]
