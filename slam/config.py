@@ -83,12 +83,14 @@ class TrackingConfig(_Closed):
     trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation in voxels")
     odometry_distance: float = Field(0.07, gt=0, description="max point distance for dense correspondences (m)")
     odometry_iterations: list[int] = Field(
-        [5, 3, 2], min_length=1,
-        description="dense iterations per pyramid level, finest first (Open3D's default is 10/5/3: "
-                    "it never stops early, at 0.8 ms an iteration at 320x240; from the motion guess "
-                    "5/3/2 took tum_fr1_rpy's tracking from 12.7 to 10.5 s, ATE 0.0352 -> 0.0346 m; "
-                    "room-300 0.0253 -> 0.0260, office-300 0.0148 -> 0.0147, the whole office walk "
-                    "0.062 -> 0.080 m, the demo's frames 0.106 -> 0.104 m)",
+        [6], min_length=1,
+        description="dense iterations per pyramid level, coarsest level first, as Open3D's multi-scale "
+                    "odometry takes them (one entry: the tracking resolution alone, no pyramid). Open3D's "
+                    "default 10/5/3 is 10 at 80x60, 5 at 160x120 and 3 at 320x240 when tracking at 320x240. "
+                    "From the motion guess the coarse levels did harm: 6 at the tracking resolution alone "
+                    "against 5/3/2 (sessions 11-13), tracking only, tum_fr1_rpy ATE 0.0346 -> 0.0305 m, and "
+                    "the summed error of the steps more than 1 cm off fell on 7 of 8 rendered walks "
+                    "(benchmarks/README.md, session 14) at the same cost a frame",
     )
     guess: Literal["optical_flow", "sift"] = Field(
         "optical_flow",
