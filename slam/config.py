@@ -89,7 +89,7 @@ class TrackingConfig(_Closed):
                     "default 10/5/3 is 10 at 80x60, 5 at 160x120 and 3 at 320x240 when tracking at 320x240. "
                     "From the motion guess the coarse levels did harm: 6 at the tracking resolution alone "
                     "against 5/3/2 (sessions 11-13), tracking only, tum_fr1_rpy ATE 0.0346 -> 0.0305 m, and "
-                    "the summed error of the steps more than 1 cm off fell on 7 of 8 rendered walks "
+                    "the summed error of the steps more than 1 cm off fell on 8 of the 9 rendered data "
                     "(benchmarks/README.md, session 14), for 7 % more tracking time (11.1 -> 11.9 s)",
     )
     guess: Literal["optical_flow", "sift"] = Field(

@@ -5,12 +5,13 @@ Per frame (online):
    Lucas-Kanade optical flow (or SIFT matches), back-projected with the previous depth and
    solved by PnP with RANSAC (OpenCV) — dense odometry alone under-rotates on fast turns
    (measured on tum_fr1_rpy: 0.46 m ATE without a guess, 0.03 m with it);
-2. dense point-to-plane (or hybrid) refinement, Open3D's multi-scale RGB-D odometry, from the
-   guess against the *reference*: a raycast of the local TSDF tracking model taken at the last
-   keyframe. The model is fused and raycast only when the reference is renewed (at every
-   keyframe and every ``reference_max_gap`` frames), not at every frame: that was 70 % of the
-   time per frame (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread). The
-   model is :mod:`slam.frontend.tracking_model`'s, here or (``model_worker``) on a worker process;
+2. dense point-to-plane (or hybrid) refinement, Open3D's RGB-D odometry (at the tracking
+   resolution alone by default: ``odometry_iterations``), from the guess against the
+   *reference*: a raycast of the local TSDF tracking model taken at the last keyframe. The
+   model is fused and raycast only when the reference is renewed (at every keyframe and every
+   ``reference_max_gap`` frames), not at every frame: that was 70 % of the time per frame
+   (raycast 57 ms + integration 54 ms against 13 ms of ICP, one thread). The model is
+   :mod:`slam.frontend.tracking_model`'s, here or (``model_worker``) on a worker process;
 3. a degeneracy check, once per reference: the translations its surfaces pin with less than
    ``min_conditioning`` of the strongest point-to-plane information (sum of n n^T: the two
    slides in front of a single wall, the one along a corridor) are taken from the feature
