@@ -184,10 +184,3 @@ def dataset_folder(spec: str, out: Path, width: int, height: int, overrides: lis
             return folder, [*SMALL_RENDER_OVERRIDES, *overrides]
         return folder, list(overrides)
     return (Path(spec) if Path(spec).is_dir() else data_dir() / spec), list(overrides)
-
-
-def dataset_at_320x240(spec: str, out: Path, overrides: list[str]) -> tuple[Path, list[str]]:
-    """(dataset folder, config overrides) for ``spec``: ``synth:...`` rendered at 320x240 into
-    ``out`` and tracked at full resolution (``SMALL_RENDER_OVERRIDES`` first, as the demo does),
-    else a folder (a path, or a name under the data folder) with ``overrides`` as they are."""
-    return dataset_folder(spec, out, 320, 240, overrides)

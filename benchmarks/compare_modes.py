@@ -24,7 +24,7 @@ import json
 import time
 from pathlib import Path
 
-from _common import data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+from _common import dataset_folder, format_table, machine_line, parse_synthetic
 
 DEFAULT = ["tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "synth:room:600", "synth:office:600", "synth:apartment:600"]
 
@@ -50,7 +50,6 @@ def main() -> None:
     from slam.config import load_config
     from slam.experiment import INPUT_ROW, noisy_odometry_experiment
     from slam.io import open_dataset
-    from slam.synth import SMALL_RENDER_OVERRIDES
 
     print(machine_line(), flush=True)
     modes = parse_modes(args.modes)
@@ -60,13 +59,8 @@ def main() -> None:
     jobs = [(f"{spec}:seed{seed}" if len(seeds) > 1 else spec, spec, seed) for spec in args.datasets
             for seed in (seeds if parse_synthetic(spec) else [0])]
     for label, spec, seed in jobs:
-        config = load_config(None, args.overrides)
-        if parse_synthetic(spec):
-            folder = render_synthetic(spec, args.out / "data", width, height, seed=seed)
-            if width <= 320:
-                config = load_config(None, [*SMALL_RENDER_OVERRIDES, *args.overrides])
-        else:
-            folder = Path(spec) if Path(spec).is_dir() else data_dir() / spec
+        folder, overrides = dataset_folder(spec, args.out / "data", width, height, args.overrides, seed=seed)
+        config = load_config(None, overrides)
         name = label.replace(":", "_")
         spec = label
         dataset = open_dataset(folder, config.dataset)

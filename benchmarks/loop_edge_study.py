@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import cached_tracking, dataset_at_320x240, format_table, machine_line
+from _common import cached_tracking, dataset_folder, format_table, machine_line
 
 DEFAULT = ["tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "synth:room:600", "synth:office:900", "synth:apartment:900"]
 
@@ -53,8 +53,8 @@ def main() -> None:
     print(machine_line(), flush=True)
     summary, edge_rows = [], []
     for spec in args.datasets:
-        folder, overrides = dataset_at_320x240(
-            spec, args.out / "data", list(args.overrides) + ([f"loops.mode={args.mode}"] if args.mode else []))
+        folder, overrides = dataset_folder(
+            spec, args.out / "data", 320, 240, list(args.overrides) + ([f"loops.mode={args.mode}"] if args.mode else []))
         config = load_config(None, overrides)
         dataset = open_dataset(folder, config.dataset)
         name = spec.replace(":", "_").replace("/", "_")

@@ -19,7 +19,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa: E402
 

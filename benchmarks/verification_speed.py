@@ -27,7 +27,7 @@ import argparse
 import time
 from pathlib import Path
 
-from _common import (cached_tracking, commit, data_dir, dataset_at_320x240, format_table, machine_line,
+from _common import (cached_tracking, commit, data_dir, dataset_folder, format_table, machine_line,
                      reference_frames_per_second)
 
 DEFAULT = ["tum_fr1_rpy", "synth:office:900"]
@@ -57,7 +57,7 @@ def main() -> None:
     print(f"# reference: bare Open3D odometry {reference:.1f} frames/s ({frame_ms:.1f} ms a frame)", flush=True)
     rows = []
     for spec in args.datasets:
-        folder, overrides = dataset_at_320x240(spec, args.out / "data", [
+        folder, overrides = dataset_folder(spec, args.out / "data", 320, 240, [
             "loops.mode=hierarchical", "verify.budget_s=0", "verify.max_candidates=0", *args.overrides])
         config = load_config(None, overrides)
         prepare(config)
