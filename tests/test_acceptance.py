@@ -220,3 +220,84 @@ def test_correct_loops_remove_drift():
 
     assert end_error(tracked) > 0.03, "the chain should drift"
     assert end_error(result.poses) < 0.3 * end_error(tracked)
+
+
+# -- the pairwise test in batches and the maximum consistent set ----------------------------------
+
+
+def test_batched_pairwise_test_is_the_pair_by_pair_one_across_a_break_and_both_orders():
+    from slam.backend.acceptance import pairwise_d2
+
+    config = PoseGraphConfig()
+    truth = straight_walk(40)
+    odometry = odometry_of(truth, config)
+    steps = [(e.T_ij, covariance_of(e.information)) for e in odometry]
+    steps[20] = (steps[20][0], np.eye(6) * UNBOUNDED)  # a tracking break between keyframes 20 and 21
+    chain = OdometryChain(steps)
+    rng = np.random.default_rng(3)
+    loops = []
+    for _ in range(25):  # loops either side of the break and across it, in any keyframe order
+        i, j = (int(v) for v in rng.choice(40, size=2, replace=False))
+        loops.append(loop(truth, i, j, float(rng.uniform(0, 0.05)), float(rng.uniform(0, 3))))
+    covs = [covariance_of(e.information) for e in loops]
+    d2 = pairwise_d2(loops, OdometryChain(steps), covs, chunk=7)  # several batches
+    assert d2.shape == (25, 25) and np.all(np.diag(d2) == 0) and np.array_equal(d2, d2.T)
+    for a in range(25):
+        for b in range(a + 1, 25):
+            A, B = loops[a], loops[b]
+            T_ik, S_ik = chain.between(A.i, B.i)
+            T_lj, S_lj = chain.between(B.j, A.j)
+            T_pred, S_pred = compose([(T_ik, S_ik), (B.T_ij, covs[b]), (T_lj, S_lj)])
+            e = log_se3_approx(np.linalg.inv(T_pred) @ A.T_ij)
+            expected = float(e @ np.linalg.solve(S_pred + covs[a], e))
+            assert d2[a, b] == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_largest_compatible_set_is_a_maximum_clique_and_prefers_earlier_items():
+    import networkx as nx
+
+    from slam.backend.acceptance import largest_compatible_set
+
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        n = int(rng.integers(2, 40))
+        compatible = rng.random((n, n)) < rng.uniform(0.5, 0.98)
+        compatible = np.triu(compatible, 1)
+        compatible = compatible | compatible.T
+        np.fill_diagonal(compatible, True)
+        chosen = largest_compatible_set(compatible)
+        assert np.all(compatible[np.ix_(chosen, chosen)]), "not a clique"
+        graph = nx.Graph()
+        graph.add_nodes_from(range(n))
+        graph.add_edges_from(zip(*np.nonzero(np.triu(compatible, 1))))
+        best, _ = nx.max_weight_clique(graph, weight=None)
+        assert len(chosen) == len(best), f"trial {trial}: {len(chosen)} items, the maximum is {len(best)}"
+    # Ties go to the earlier items: 1 and 3 conflict with each other only.
+    compatible = np.ones((5, 5), bool)
+    compatible[1, 3] = compatible[3, 1] = False
+    assert largest_compatible_set(compatible) == [0, 1, 2, 4]
+    assert largest_compatible_set(np.ones((4, 4), bool)) == [0, 1, 2, 3]
+
+
+def test_pcm_over_hundreds_of_loops_keeps_the_good_ones_and_drops_the_bad():
+    # 300 loops over 400 keyframes, 10 % of them wrong (a twin place: 0.3 m and 10 deg off, each
+    # its own way): the pairwise test in batches and the exact set (the former pure-Python clique
+    # search took minutes at this size).
+    config = PoseGraphConfig()
+    truth = straight_walk(400)
+    chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry_of(truth, config)])
+    rng = np.random.default_rng(0)
+    loops, bad = [], []
+    for k in range(300):
+        i = int(rng.integers(0, 340))
+        j = int(rng.integers(i + 30, 400))
+        edge = loop(truth, i, j, 0.003, 0.1)
+        if rng.random() < 0.1:
+            axis = rng.normal(size=3)
+            off = se3(axis / np.linalg.norm(axis) * np.radians(10.0), rng.normal(size=3) / np.sqrt(3) * 0.3)
+            edge = LoopEdge(i, j, edge.T_ij @ off, edge.information, 1.0)
+            bad.append(k)
+        loops.append(edge)
+    result = accept_loops(loops, chain, [covariance_of(e.information) for e in loops], config)
+    assert 20 <= len(bad) <= 40
+    assert sorted(set(range(300)) - set(bad)) == result.accepted

@@ -13,7 +13,11 @@ optimisation, every loop is tested in the manner of Kimera-RPGO (Rosinol et al. 
    the loop's own;
 2. pairwise consistency: two loops (i, j) and (k, l) agree when the cycle loop a, odometry
    j -> l, loop b, odometry k -> i closes within its accumulated uncertainty (the same test);
-   the largest set of mutually consistent loops (a maximum clique) is kept.
+   the largest set of mutually consistent loops (a maximum clique) is kept. All pairs are tested
+   in numpy batches (:func:`pairwise_d2`) and the clique is found exactly as a 0/1 program
+   (:func:`largest_compatible_set`, scipy's HiGHS); among equally large sets the earliest-verified
+   loops are preferred. (networkx's pure-Python clique search it replaces took 94 s for 300 loops
+   over 400 keyframes, this 1.9 s; the rendered apartment walks verify 320-360 loops a mode.)
 
 A loop across a tracking break has no odometry chain to be tested against (the chain's
 covariance is unbounded there), so only the pairwise test can reject it.
@@ -229,26 +233,130 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
 
 def pair_consistent(a, b, cov_a: np.ndarray, cov_b: np.ndarray, chain: OdometryChain, threshold: float) -> bool:
     """Whether loops a = (i, j) and b = (k, l) agree: T_ij measured by a against the path
-    i -> k (odometry), k -> l (loop b), l -> j (odometry)."""
+    i -> k (odometry), k -> l (loop b), l -> j (odometry). One pair at a time; the acceptance
+    itself tests all pairs at once (:func:`pairwise_d2`, the same arithmetic)."""
     T_ik, S_ik = chain.between(a.i, b.i)
     T_lj, S_lj = chain.between(b.j, a.j)
     T_pred, S_pred = compose([(T_ik, S_ik), (np.asarray(b.T_ij), cov_b), (T_lj, S_lj)])
     return mahalanobis2(T_pred, np.asarray(a.T_ij), S_pred + cov_a) <= threshold
 
 
-def _largest_consistent_set(loops, candidates: list[int], chain: OdometryChain, covariances, threshold: float) -> set[int]:
-    import networkx as nx
+def _adjoints(T: np.ndarray) -> np.ndarray:
+    """:func:`adjoint` of a stack of poses (N, 4, 4) -> (N, 6, 6)."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    skew = np.zeros((len(T), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    out = np.zeros((len(T), 6, 6))
+    out[:, :3, :3] = R
+    out[:, 3:, 3:] = R
+    out[:, 3:, :3] = skew @ R
+    return out
 
-    graph = nx.Graph()
-    graph.add_nodes_from(candidates)
-    chain.prepare([pair for x, a in enumerate(candidates) for b in candidates[x + 1:]
-                   for pair in ((loops[a].i, loops[b].i), (loops[b].j, loops[a].j))])
-    for x, a in enumerate(candidates):
-        for b in candidates[x + 1:]:
-            if pair_consistent(loops[a], loops[b], covariances[a], covariances[b], chain, threshold):
-                graph.add_edge(a, b)
-    clique, _ = nx.max_weight_clique(graph, weight=None)
-    return set(clique)
+
+def _transpose(A: np.ndarray) -> np.ndarray:
+    return np.swapaxes(A, -1, -2)
+
+
+def _chain_between(chain: OdometryChain, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``chain.between`` for many keyframe pairs at once: (T (N, 4, 4), Sigma (N, 6, 6)), each
+    distinct pair walked once (in increasing order; a reversed one is inverted, as ``between`` does)."""
+    lo, hi = np.minimum(starts, ends), np.maximum(starts, ends)
+    keys, where = np.unique(np.stack([lo, hi], axis=1), axis=0, return_inverse=True)
+    where = where.reshape(-1)
+    chain.prepare([(int(i), int(j)) for i, j in keys if i != j])
+    T = np.empty((len(keys), 4, 4))
+    S = np.empty((len(keys), 6, 6))
+    for n, (i, j) in enumerate(keys):
+        T[n], S[n] = chain.between(int(i), int(j))
+    T, S = T[where], S[where]
+    flip = np.flatnonzero(starts > ends)
+    if len(flip):  # inverse(): (T^-1, Ad(T) Sigma Ad(T)^T)
+        A = _adjoints(T[flip])
+        S[flip] = A @ S[flip] @ _transpose(A)
+        T[flip] = np.linalg.inv(T[flip])
+    return T, S
+
+
+def pairwise_d2(loops, chain: OdometryChain, covariances, chunk: int = 20000) -> np.ndarray:
+    """(n, n) squared Mahalanobis distances of the pairwise test, in batches: entry [a, b] (a < b)
+    tests loop a against the cycle through loop b, as :func:`pair_consistent` does (the same
+    compose and residual, per pair); the lower triangle mirrors it and the diagonal is 0."""
+    n = len(loops)
+    d2 = np.zeros((n, n))
+    if n < 2:
+        return d2
+    I = np.array([loop.i for loop in loops])
+    J = np.array([loop.j for loop in loops])
+    T_loop = np.array([np.asarray(loop.T_ij, dtype=np.float64) for loop in loops])
+    C_loop = np.array([np.asarray(c, dtype=np.float64) for c in covariances])
+    first, second = np.triu_indices(n, k=1)
+    for s in range(0, len(first), chunk):
+        a, b = first[s:s + chunk], second[s:s + chunk]
+        T_ik, S_ik = _chain_between(chain, I[a], I[b])
+        T_lj, S_lj = _chain_between(chain, J[b], J[a])
+        # compose([(T_ik, S_ik), (T_b, cov_b), (T_lj, S_lj)]), from the right end as compose() does
+        A = _adjoints(np.linalg.inv(T_lj))
+        T_tail = T_loop[b] @ T_lj
+        cov = S_lj + A @ C_loop[b] @ _transpose(A)
+        A = _adjoints(np.linalg.inv(T_tail))
+        cov = cov + A @ S_ik @ _transpose(A)
+        T_pred = T_ik @ T_tail
+        # mahalanobis2(T_pred, T_a, cov + cov_a)
+        E = np.linalg.inv(T_pred) @ T_loop[a]
+        e = np.concatenate([Rotation.from_matrix(E[:, :3, :3]).as_rotvec(), E[:, :3, 3]], axis=1)
+        solved = np.linalg.solve(cov + C_loop[a], e[:, :, None])[:, :, 0]
+        d2[a, b] = np.einsum("ij,ij->i", e, solved)
+    return d2 + d2.T
+
+
+def largest_compatible_set(compatible: np.ndarray, time_limit_s: float = 60.0) -> list[int]:
+    """Indices of a largest set of mutually compatible items (a maximum clique of the graph
+    ``compatible``, a symmetric boolean matrix), exactly, and of the largest sets the one that
+    prefers earlier items (the lowest sum of indices: loops are given in verification order, best
+    first). Items compatible with every other are in every maximum clique and are kept outright;
+    among the rest, the largest set with no incompatible pair is a maximum independent set of the
+    conflict graph, a 0/1 program (x_a + x_b <= 1 for each conflict) solved by scipy's HiGHS
+    (``milp``), then again for the tie-break with its size fixed. Deterministic. If HiGHS stops at
+    ``time_limit_s`` without proving its set largest, its best set is used, and that is logged."""
+    conflict = ~np.asarray(compatible, dtype=bool)
+    np.fill_diagonal(conflict, False)
+    conflicted = np.flatnonzero(conflict.any(axis=1))
+    free = [int(k) for k in np.flatnonzero(~conflict.any(axis=1))]
+    if len(conflicted) == 0:
+        return free
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    m = len(conflicted)
+    a, b = np.nonzero(np.triu(conflict[np.ix_(conflicted, conflicted)], k=1))
+    pairs = coo_matrix((np.ones(2 * len(a)), (np.repeat(np.arange(len(a)), 2), np.stack([a, b], axis=1).reshape(-1))),
+                       shape=(len(a), m))
+    options = {"time_limit": time_limit_s, "mip_rel_gap": 0.0}
+
+    def solve(cost: np.ndarray, constraints: list):
+        return milp(c=cost, constraints=constraints, integrality=np.ones(m), bounds=Bounds(0, 1), options=options)
+
+    no_conflict = [LinearConstraint(pairs, -np.inf, 1.0)]
+    largest = solve(-np.ones(m), no_conflict)
+    if largest.x is None:  # nothing found in the time: keep the loops that conflict with none
+        log.warning("loop acceptance: no consistent set among %d conflicting loops found in %.0f s; "
+                    "only the %d loops without a conflict are kept", m, time_limit_s, len(free))
+        return free
+    size = int(round(largest.x.sum()))
+    earliest = solve(conflicted.astype(np.float64),
+                     [*no_conflict, LinearConstraint(np.ones((1, m)), size, size)])
+    best = earliest if earliest.x is not None else largest
+    if largest.status != 0 or best.status != 0:
+        log.warning("loop acceptance: the largest consistent set among %d conflicting loops was not "
+                    "proven within %.0f s (%s); the best set found is used", m, time_limit_s, best.message)
+    chosen = [int(conflicted[k]) for k in np.flatnonzero(best.x > 0.5)]
+    return sorted(free + chosen)
+
+
+def _largest_consistent_set(loops, candidates: list[int], chain: OdometryChain, covariances, threshold: float) -> set[int]:
+    d2 = pairwise_d2([loops[k] for k in candidates], chain, [covariances[k] for k in candidates])
+    return {candidates[k] for k in largest_compatible_set(d2 <= threshold)}
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
