@@ -9,7 +9,7 @@ import pytest
 
 from slam.config import VerifyConfig
 from slam.frontend.tracking import rotation_angle_deg
-from slam.frontend.verify import Verifier, column_argmin, match_descriptors
+from slam.frontend.verify import Verifier, match_descriptors
 from slam.synth import Renderer, build_scene, camera_intrinsics
 from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
 
@@ -105,14 +105,36 @@ def test_mutual_ratio_matching():
     assert len(match_descriptors(a[:1], b, 0.8)) == 0
 
 
-def test_column_argmin_is_numpys_argmin_down_the_columns_ties_included():
+def _mutual_ratio_reference(a, b, ratio):
+    """The mutual ratio test over the whole matrix both ways (numpy's argmin down the columns)."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    d = a @ b.T
+    d *= -2.0
+    d += (a * a).sum(1)[:, None]
+    d += (b * b).sum(1)[None, :]
+    out = []
+    for axis in (1, 0):
+        m = d if axis == 1 else d.T.copy()
+        best = np.argmin(m, axis=1)
+        first = m[np.arange(len(best)), best].copy()
+        m = m.copy()
+        m[np.arange(len(best)), best] = np.inf
+        second = m.min(axis=1)
+        out.append(np.where(np.maximum(first, 0) < ratio**2 * np.maximum(second, 0), best, -1))
+    ab, ba = out
+    return {(i, int(ab[i])) for i in range(len(a)) if ab[i] >= 0 and ba[ab[i]] == i}
+
+
+def test_mutual_matching_is_the_whole_matrix_test_ties_included():
     rng = np.random.default_rng(1)
-    for shape in [(1, 5), (7, 1), (40, 60), (300, 200)]:
-        d = rng.integers(0, 4, size=shape).astype(np.float32)  # few values: many ties in a column
-        assert np.array_equal(column_argmin(d), np.argmin(d, axis=0)), shape
-    d = rng.random((50, 80), dtype=np.float32)
-    d[:, 3] = np.inf   # a column with no finite distance still gives its first row
-    assert np.array_equal(column_argmin(d), np.argmin(d, axis=0))
+    for shape_a, shape_b, values in [(2, 5, 4), (7, 2, 4), (40, 60, 3), (300, 200, 2), (500, 700, 256)]:
+        # few distinct values: many ties in rows and columns; 256: SIFT-like uint8 descriptors
+        a = rng.integers(0, values, size=(shape_a, 128)).astype(np.float32)
+        b = np.concatenate([a[: min(shape_a, shape_b) // 2], rng.integers(0, values, size=(shape_b - min(shape_a, shape_b) // 2, 128))]).astype(np.float32)
+        b[: len(b) // 4] += rng.integers(0, 2, size=(len(b) // 4, 128))  # near copies, some exact
+        pairs = {tuple(map(int, p)) for p in match_descriptors(a, b, 0.8)}
+        assert pairs == _mutual_ratio_reference(a, b, 0.8), (shape_a, shape_b, values)
+    assert len(match_descriptors(rng.normal(size=(5, 128)), rng.normal(size=(1, 128)), 0.8)) == 0
 
 
 def test_a_pair_is_verified_once_and_charged_as_if_alone(keyframes):
@@ -143,8 +165,8 @@ def test_release_drops_the_caches_but_keeps_the_outcomes(keyframes):
     fresh = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 3, 0.5))
     after = verifier.verify(LoopCandidate(0, 3, 0.5))   # a new pair still verifies, recomputing
     assert type(after) is type(fresh)
-    if isinstance(fresh, LoopEdge):
-        assert np.allclose(after.T_ij, fresh.T_ij, atol=1e-9)
+    if isinstance(fresh, LoopEdge):  # to Open3D's heap-dependent digits (see _same_on_two_threads)
+        np.testing.assert_allclose(after.T_ij, fresh.T_ij, rtol=0, atol=5e-4)
 
 
 def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes):
@@ -188,8 +210,8 @@ def test_point_to_plane_conditioning_flags_a_single_wall():
 
 
 def test_two_threads_give_the_same_results_and_compute_each_keyframe_once(keyframes, monkeypatch):
-    """verify_queue on two threads: the same outcomes, bit for bit and in queue order, as one
-    after another; each keyframe's features extracted once although both threads need them."""
+    """verify_queue on two threads: the same outcomes, in queue order, as one after another (to
+    Open3D's last digits); each keyframe's features extracted once although both threads need them."""
     import open3d as o3d
 
     import slam.frontend.verify as verify_module
@@ -230,7 +252,13 @@ def _same_on_two_threads(keyframes, monkeypatch, verify_module) -> None:
     for (_, a), (_, b) in zip(serial, parallel):
         assert type(a) is type(b)
         if isinstance(a, LoopEdge):
-            assert np.array_equal(a.T_ij, b.T_ij) and np.array_equal(a.information, b.information)
+            # Not bit for bit: Open3D's hybrid odometry gives other last digits for the same
+            # pixels where its buffers land elsewhere in memory, which differs between two
+            # verifiers whether one thread or two ran them; on this pair that grows to ~0.1 mm
+            # (benchmarks/README.md, session 15). Wrong features or a mixed-up pair are cm off.
+            np.testing.assert_allclose(a.T_ij, b.T_ij, rtol=0, atol=5e-4)
+            np.testing.assert_allclose(a.information, b.information, rtol=0.02,
+                                       atol=1e-6 * np.abs(a.information).max())
         else:
             assert a.reason == b.reason
     assert sum(isinstance(r, LoopEdge) for _, r in parallel) >= 2

@@ -491,8 +491,12 @@ def point_to_plane_conditioning(source_depth: np.ndarray, target_depth: np.ndarr
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
     """(M, 2) index pairs (into a, into b) that pass Lowe's ratio test both ways (mutual):
-    both nearest neighbours of every row and column from one distance matrix (one BLAS product;
-    exact, unlike FLANN's approximate search)."""
+    both nearest neighbours of every row from one distance matrix (one BLAS product; exact,
+    unlike FLANN's approximate search), and of the columns only those some row chose: a pair is
+    mutual only if its column's own test picks that row, so no other column's result is used.
+    Those columns are copied out contiguous first (numpy reduces down the columns of a C-ordered
+    matrix with a stride: the column pass over all of a 3000x3000 ASIFT matrix was half the time
+    of a verification). Ties go to the lower index, as numpy's argmin gives them."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), dtype=int)
     a = np.asarray(a, np.float32)
@@ -503,30 +507,24 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
     d2 += (b * b).sum(1)[None, :]
     r2 = ratio * ratio
 
-    def good(d: np.ndarray, axis: int) -> np.ndarray:  # best index along axis if its ratio test passes, else -1
-        best = np.argmin(d, axis=1) if axis == 1 else column_argmin(d)
-        index = (np.arange(len(best)), best) if axis == 1 else (best, np.arange(len(best)))
+    def nearest(d: np.ndarray) -> np.ndarray:  # each row's nearest column if its ratio test passes, else -1
+        best = np.argmin(d, axis=1)
+        index = (np.arange(len(best)), best)
         first = d[index].copy()
         d[index] = np.inf
-        second = d.min(axis=axis)
+        second = d.min(axis=1)
         d[index] = first
         return np.where(np.maximum(first, 0.0) < r2 * np.maximum(second, 0.0), best, -1)
 
-    ab, ba = good(d2, 1), good(d2, 0)
+    ab = nearest(d2)
     rows = np.flatnonzero(ab >= 0)
+    if len(rows) == 0:
+        return np.zeros((0, 2), dtype=int)
+    columns = np.unique(ab[rows])
+    ba = np.full(d2.shape[1], -1, dtype=np.intp)
+    ba[columns] = nearest(np.ascontiguousarray(d2[:, columns].T))
     mutual = ba[ab[rows]] == rows
     return np.stack([rows[mutual], ab[rows[mutual]]], axis=1).astype(int).reshape(-1, 2)
-
-
-def column_argmin(d: np.ndarray) -> np.ndarray:
-    """``np.argmin(d, axis=0)`` (the first row of each column's minimum) for a C-ordered matrix,
-    from a row-wise minimum and the rows that reach it: numpy's argmin down the columns walks the
-    matrix with a stride and is 10-30x slower on the (3000, 3000) ASIFT distance matrices."""
-    mins = d.min(axis=0)
-    rows, cols = np.nonzero(d == mins)
-    best = np.full(d.shape[1], d.shape[0], dtype=np.intp)
-    np.minimum.at(best, cols, rows)
-    return best
 
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, keyframe: Keyframe,
