@@ -89,9 +89,8 @@ def test_hierarchical_candidates_reach_the_opposite_direction_revisits(corridor_
     keyframes, HUTS's candidates reach half of the revisits seen from 90-180 deg, about as many
     as frame-by-frame retrieval on the same descriptors. Which of the two finds more on this clip
     depends on the CPU's floating-point kernels (the vocabulary's and the clusters' k-means):
-    measured 49 against 44 of 71 where the suite was written, 38
-    against 42 (AP 0.316 / 0.322) on an AVX2-only machine of session 15, where the commit before
-    failed this test as it stood (``>``). Verified and kept opposite-direction loops are the next
+    measured 49 against 44 of 71 where the suite was written, 38 against 42 (AP 0.316 / 0.322) on
+    an AVX2-only machine of session 15, where the commit before failed this test as it stood (``>``). Verified and kept opposite-direction loops are the next
     test's; the method's own case on controlled descriptors is tests/test_loops.py's."""
     dataset, config, tracking = corridor_tracked
     _, descriptors = corridor_described

@@ -458,7 +458,7 @@ def test_retrieval_threshold_and_block_size_do_not_change_the_answer():
     # (the blocks' products round differently: seen on an AVX2-only machine).
     a = {(c.i, c.j): c.score for c in big.candidates}
     b = {(c.i, c.j): c.score for c in small.candidates}
-    assert a.keys() == b.keys() and len(a) == len(big.candidates) > 0
+    assert a.keys() == b.keys() and len(a) == len(big.candidates) == len(small.candidates) > 0
     np.testing.assert_allclose([a[k] for k in sorted(a)], [b[k] for k in sorted(a)], atol=1e-6)
     none = detect_loops("retrieval", keyframes, d, LoopsConfig(retrieval=RetrievalConfig(similarity_threshold=1.0)))
     assert none.candidates == [] and any("no keyframe pair" in n for n in none.notes)

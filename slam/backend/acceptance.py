@@ -231,16 +231,6 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
     return result
 
 
-def pair_consistent(a, b, cov_a: np.ndarray, cov_b: np.ndarray, chain: OdometryChain, threshold: float) -> bool:
-    """Whether loops a = (i, j) and b = (k, l) agree: T_ij measured by a against the path
-    i -> k (odometry), k -> l (loop b), l -> j (odometry). One pair at a time; the acceptance
-    itself tests all pairs at once (:func:`pairwise_d2`, the same arithmetic)."""
-    T_ik, S_ik = chain.between(a.i, b.i)
-    T_lj, S_lj = chain.between(b.j, a.j)
-    T_pred, S_pred = compose([(T_ik, S_ik), (np.asarray(b.T_ij), cov_b), (T_lj, S_lj)])
-    return mahalanobis2(T_pred, np.asarray(a.T_ij), S_pred + cov_a) <= threshold
-
-
 def _adjoints(T: np.ndarray) -> np.ndarray:
     """:func:`adjoint` of a stack of poses (N, 4, 4) -> (N, 6, 6)."""
     R, t = T[:, :3, :3], T[:, :3, 3]
@@ -280,8 +270,9 @@ def _chain_between(chain: OdometryChain, starts: np.ndarray, ends: np.ndarray) -
 
 def pairwise_d2(loops, chain: OdometryChain, covariances, chunk: int = 20000) -> np.ndarray:
     """(n, n) squared Mahalanobis distances of the pairwise test, in batches: entry [a, b] (a < b)
-    tests loop a against the cycle through loop b, as :func:`pair_consistent` does (the same
-    compose and residual, per pair); the lower triangle mirrors it and the diagonal is 0."""
+    tests loop a = (i, j) against the path i -> k (odometry), k -> l (loop b), l -> j (odometry):
+    :func:`compose` of the three and :func:`mahalanobis2` of loop a's T_ij against it, per pair, with
+    the same arithmetic; the lower triangle mirrors it and the diagonal is 0."""
     n = len(loops)
     d2 = np.zeros((n, n))
     if n < 2:
