@@ -638,7 +638,12 @@ class VerifyConfig(_Closed):
     fallback_rotate_step: float = Field(90.0, gt=0, le=180, description="ASIFT's in-plane rotation step (deg) / tilt")
     ratio_test: float = Field(0.8, gt=0, le=1, description="Lowe's ratio, applied both ways (mutual)")
     pnp_reprojection_px: float = Field(3.0, gt=0, description="RANSAC inlier threshold at keyframe scale")
-    min_inliers: int = Field(25, ge=6, description="PnP inliers needed")
+    min_inliers: int = Field(
+        12, ge=6,
+        description="PnP inliers needed (25 until session 16: a place seen from the far side shares 10-21 ASIFT "
+                    "inliers, and where PnP finds them the pose is right; the wrong poses such few matches "
+                    "also give are refused by the free-space test)",
+    )
     min_inlier_ratio: float = Field(0.15, ge=0, le=1, description="PnP inliers / matches with depth needed")
     depth_max: float = Field(4.0, gt=0, description="depth used by the dense ICP (m)")
     icp_max_distance: float = Field(0.02, gt=0, description="ICP correspondence distance (m)")
@@ -647,11 +652,27 @@ class VerifyConfig(_Closed):
         description="dense (projective) ICP iterations per image pyramid level, coarsest first",
     )
     min_fitness: float = Field(
-        0.2, ge=0, le=1,
+        0.12, ge=0, le=1,
         description="ICP fitness needed: the fraction of the keyframe's depth pixels with a correspondence "
-                    "(projective: ~0.8x the nearest-neighbour fraction of point-cloud ICP, measured on tum_fr1_rpy)",
+                    "(projective: ~0.8x the nearest-neighbour fraction of point-cloud ICP, measured on tum_fr1_rpy). "
+                    "0.2 until session 16: ICP started from the ground-truth pose of rendered revisits at 90-180 deg "
+                    "reaches a median 0.18 (their overlap, not their error), so overlap is judged by "
+                    "max_free_space_violation instead",
     )
     max_rmse: float = Field(0.03, gt=0, description="ICP inlier RMSE allowed (m)")
+    max_free_space_violation: float = Field(
+        0.25, ge=0, le=1,
+        description="largest share of the registered overlap that may contradict the other keyframe's view: "
+                    "j's depth moved into i's camera lying more than free_space_margin in front of the nearest "
+                    "surface i sees (slam.frontend.verify.free_space_violation); 1 = no such test. Measured "
+                    "(session 16, candidates verified with 12 inliers and no fitness gate): correct poses "
+                    "(< 10 cm / 5 deg off) at most 0.12 (99 % below 0.03) on the rendered office and apartment "
+                    "walks, 0.17 on tum_fr1_rpy (real depth); wrong ones 0.28-0.98 on the rendered walks, but 0 "
+                    "where the apartment's twin rooms are identical (that is the consistency test's job)",
+    )
+    free_space_margin: float = Field(
+        0.03, gt=0, description="how far in front of i's surface a point of j must lie to violate it (m)"
+    )
     max_icp_shift: float = Field(0.15, gt=0, description="ICP may move the PnP pose this far (m)")
     max_icp_turn: float = Field(8.0, gt=0, description="... and turn it this much (deg)")
     min_conditioning: float = Field(

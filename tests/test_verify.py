@@ -6,10 +6,11 @@ import time
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from slam.config import VerifyConfig
 from slam.frontend.tracking import rotation_angle_deg
-from slam.frontend.verify import Verifier, match_descriptors
+from slam.frontend.verify import Verifier, free_space_violation, match_descriptors
 from slam.synth import Renderer, build_scene, camera_intrinsics
 from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
 
@@ -50,6 +51,48 @@ def test_recovers_known_relative_pose(keyframes, verifier, j):
     assert edge.information.shape == (6, 6)
     assert np.allclose(edge.information, edge.information.T)
     assert edge.stats["inliers"] >= VerifyConfig().min_inliers
+    assert edge.stats["free_space_violation"] < 0.05
+
+
+def test_free_space_violation_tells_a_correct_pose_from_a_wrong_one(keyframes):
+    """Keyframe 1's depth moved into keyframe 0's camera by the true pose lies on what 0 sees;
+    moved 30 cm further toward 0's camera (or turned 20 degrees) most of it floats in front of
+    0's surfaces, where 0's camera sees empty space. Pixels 0 cannot see (behind its surfaces,
+    outside its image) are no evidence either way: a view from the far side that shares little
+    is not penalised for what it does not share."""
+    k0, k1 = keyframes[0], keyframes[1]
+    truth = np.linalg.inv(k0.pose) @ k1.pose
+
+    def violation(T):
+        return free_space_violation(k1.depth, k0.depth, k1.intrinsics, T, 0.02, 0.03, 4.0)
+
+    assert violation(truth) < 0.02
+    closer = np.eye(4)
+    closer[2, 3] = -0.30  # along 0's optical axis, toward its camera
+    assert violation(closer @ truth) > 0.5
+    turned = np.eye(4)
+    turned[:3, :3] = Rotation.from_euler("y", 20, degrees=True).as_matrix()
+    assert violation(truth @ turned) > 0.3
+    # No pixel known to both: no evidence of agreement
+    away = np.eye(4)
+    away[2, 3] = -20.0
+    assert violation(away @ truth) == 1.0
+
+
+def test_hidden_surfaces_are_no_violation_and_floating_ones_are():
+    """Target i sees a wall 2 m away with a box 1 m away over its left third. A source view of the
+    bare wall (the box not in its view) is hidden behind the box there, and consistent elsewhere:
+    nothing violates. A source that puts a box 1.5 m away over the right third, where i sees the
+    wall through it, violates with exactly those pixels."""
+    k = camera_intrinsics(320, 240)
+    target = np.full((240, 320), 2.0)
+    target[:, :100] = 1.0
+    wall = np.full((240, 320), 2.0)
+    assert free_space_violation(wall, target, k, np.eye(4), 0.02, 0.03, 4.0) == 0.0
+    floating = wall.copy()
+    floating[:, 220:] = 1.5
+    ratio = free_space_violation(floating, target, k, np.eye(4), 0.02, 0.03, 4.0)
+    assert ratio == pytest.approx(100 / 220, abs=0.01)  # box columns / (box + the consistent wall)
 
 
 def test_rejects_non_overlapping_pair_and_counts_it(verifier):
@@ -70,7 +113,7 @@ def test_features_are_cached_per_keyframe(keyframes, verifier):
 
 
 def test_affine_features_take_over_where_the_first_ones_fail(keyframes):
-    # Eight RootSIFT features a keyframe cannot give 25 PnP inliers: the ASIFT fallback then
+    # Eight RootSIFT features a keyframe cannot give 12 PnP inliers: the ASIFT fallback then
     # verifies the pair, and says so; without the fallback the pair is refused at matching.
     starved = VerifyConfig(max_features=8)
     edge = Verifier(keyframes, starved).verify(LoopCandidate(0, 3, 0.9))

@@ -15,8 +15,10 @@ For a candidate (i, j):
    multi-scale RGB-D odometry): hybrid colour + depth (photometric terms guide it where
    point-to-plane alone slides along walls);
 6. gates: inlier count and ratio, ICP fitness (fraction of j's depth pixels with a
-   correspondence) and RMSE, how far ICP moved the PnP pose, and the conditioning of the
-   information matrix (a degenerate view — one wall — is refused);
+   correspondence) and RMSE, how far ICP moved the PnP pose, free space (j's surfaces moved
+   into i's view must not lie in front of what i sees: :func:`free_space_violation`, which
+   lets a small but consistent overlap through, a place seen from the far side) and the
+   conditioning of the information matrix (a degenerate view — one wall — is refused);
 7. point-to-plane ICP on depth alone from the hybrid result (``refine: depth``, the default),
    kept where the surfaces' normals pin the translation: the edge then measures depth
    geometry, as the odometry does; colour misaligned with depth (two unregistered cameras, or
@@ -343,6 +345,11 @@ class Verifier:
                 kf_j.depth, kf_i.depth, kf_j.intrinsics, T_depth, cfg.icp_max_distance)
             if stats["plane_conditioning"] >= cfg.min_plane_conditioning:
                 T_ij = T_depth
+        stats["free_space_violation"] = free_space_violation(
+            kf_j.depth, kf_i.depth, kf_j.intrinsics, T_ij, cfg.icp_max_distance, cfg.free_space_margin, cfg.depth_max)
+        if stats["free_space_violation"] > cfg.max_free_space_violation:
+            return Rejection(kf_i.id, kf_j.id, "free space: "
+                             f"{stats['free_space_violation']:.0%} of the overlap lies in front of what i sees", stats)
         information = keyframe_information(kf_j, kf_i, T_ij, cfg.icp_max_distance, cfg.depth_max)
         eig = np.linalg.eigvalsh(information)
         conditioning = float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
@@ -487,6 +494,42 @@ def point_to_plane_conditioning(source_depth: np.ndarray, target_depth: np.ndarr
     n = normals[found]
     eig = np.linalg.eigvalsh(n.T @ n)
     return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
+
+
+def free_space_violation(source_depth: np.ndarray, target_depth: np.ndarray, intrinsics, T: np.ndarray,
+                         consistent_m: float, margin_m: float, depth_max: float, step: int = 2) -> float:
+    """How much of what two depth images agree on the ``source`` one contradicts, moved by T
+    (T_target_source, 4x4; both images in metres, 0 = none, seen through ``intrinsics``).
+
+    Every ``step``-th pixel of the source is moved into the target's camera. Where it lands on
+    target depth it is *consistent* (within ``consistent_m`` of it along the ray), hidden behind
+    it (no evidence either way), or a *violation*: more than ``margin_m`` in front of the
+    nearest surface the target sees within a pixel (3x3 minimum, so that oblique surfaces and
+    depth edges do not count), i.e. where the target's camera looks through empty space. A
+    correct pose has few violations however small the overlap (a place seen from the far side
+    shares 15-20 % of its pixels); a wrong one that ICP has pulled onto some surface has many.
+    Returns violations / (violations + consistent), 1.0 where no pixel is known to either."""
+    d = source_depth[::step, ::step]
+    rows, cols = np.nonzero((d > 0) & (d < depth_max))
+    z = d[rows, cols]
+    k = intrinsics
+    points = np.stack([(cols * step - k.cx) * z / k.fx, (rows * step - k.cy) * z / k.fy, z], axis=1)
+    points = points @ T[:3, :3].T + T[:3, 3]
+    zt = points[:, 2]
+    ahead = zt > 1e-3
+    u = np.round(points[ahead, 0] * k.fx / zt[ahead] + k.cx).astype(np.int64)
+    v = np.round(points[ahead, 1] * k.fy / zt[ahead] + k.cy).astype(np.int64)
+    zt = zt[ahead]
+    h, w = target_depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, zt = u[inside], v[inside], zt[inside]
+    seen = target_depth[v, u]
+    known = (seen > 0) & (seen < depth_max)
+    nearest = np.where((target_depth > 0) & (target_depth < depth_max), target_depth, np.inf).astype(np.float32)
+    nearest = cv2.erode(nearest, np.ones((3, 3), np.uint8))[v, u]
+    consistent = int(np.count_nonzero(known & (np.abs(zt - seen) < consistent_m)))
+    violations = int(np.count_nonzero(known & (zt < nearest - margin_m)))
+    return violations / (violations + consistent) if violations + consistent else 1.0
 
 
 def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
