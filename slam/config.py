@@ -651,6 +651,15 @@ class VerifyConfig(_Closed):
         [6, 3], min_length=1,
         description="dense (projective) ICP iterations per image pyramid level, coarsest first",
     )
+    refine_iterations: list[int] = Field(
+        [],
+        description="iterations per level of the depth-only ICP (refine, cross-check), coarsest first; empty: "
+                    "icp_iterations. Measured (session 16) with [3], the finest level alone from the hybrid result: "
+                    "26 -> 15 ms a call and the rendered apartment's edges closer to the ground truth (200 "
+                    "candidates: 195 -> 199 edges, 90th percentile 2.0 mm / 0.08 deg -> 1.3 mm / 0.04 deg), but on "
+                    "tum_fr1_rpy, every candidate verified, ATE retrieval / bow / hierarchical 0.0280 / 0.0261 / "
+                    "0.0271 -> 0.0283 / 0.0256 / 0.0294 m, so it is not the default",
+    )
     min_fitness: float = Field(
         0.12, ge=0, le=1,
         description="ICP fitness needed: the fraction of the keyframe's depth pixels with a correspondence "

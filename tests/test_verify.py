@@ -54,6 +54,19 @@ def test_recovers_known_relative_pose(keyframes, verifier, j):
     assert edge.stats["free_space_violation"] < 0.05
 
 
+def test_depth_only_refinement_on_its_own_levels(keyframes):
+    """verify.refine_iterations sets the depth-only ICP's levels apart from the hybrid one's: the
+    finest level alone still recovers the revisit, and the edge differs from the default's (the
+    option is used, not ignored)."""
+    default = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 1, 0.9))
+    fine = Verifier(keyframes, VerifyConfig(refine_iterations=[3])).verify(LoopCandidate(0, 1, 0.9))
+    assert isinstance(fine, LoopEdge) and isinstance(default, LoopEdge)
+    truth = np.linalg.inv(keyframes[0].pose) @ keyframes[1].pose
+    error = np.linalg.inv(truth) @ fine.T_ij
+    assert np.linalg.norm(error[:3, 3]) < 0.02 and rotation_angle_deg(error[:3, :3]) < 1.0
+    assert not np.allclose(fine.T_ij, default.T_ij, atol=1e-9)
+
+
 def test_free_space_violation_tells_a_correct_pose_from_a_wrong_one(keyframes):
     """Keyframe 1's depth moved into keyframe 0's camera by the true pose lies on what 0 sees;
     moved 30 cm further toward 0's camera (or turned 20 degrees) most of it floats in front of

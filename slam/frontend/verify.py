@@ -381,7 +381,8 @@ class Verifier:
                 result = odometry.rgbd_odometry_multi_scale(
                     source.rgbd, target.rgbd, o3c.Tensor(kf_source.intrinsics.matrix, o3c.float64),
                     o3c.Tensor(init), 1000.0, cfg.depth_max,
-                    [odometry.OdometryConvergenceCriteria(n) for n in cfg.icp_iterations],
+                    [odometry.OdometryConvergenceCriteria(n) for n in
+                     (cfg.icp_iterations if hybrid or not cfg.refine_iterations else cfg.refine_iterations)],
                     method, odometry.OdometryLossParams(distance, distance, 0.1),
                 )
         except RuntimeError as exc:  # a singular system: no correspondences
