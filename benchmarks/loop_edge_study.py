@@ -102,7 +102,7 @@ def study(dataset, config, out_dir: Path, cache: Path | None, name: str) -> tupl
     for edge in result.loop_edges:
         pair = (edge.i, edge.j)
         error, odo = result.edge_errors.get(pair), drift.get(pair)
-        if depth_truth is not None:
+        if depth_truth is not None and pair[0] in depth_truth and pair[1] in depth_truth:  # none before the first stamp
             depth_err.append(_error(np.linalg.inv(depth_truth[pair[0]]) @ depth_truth[pair[1]], edge.T_ij))
         view = _view_angle(dataset, tracking, pair)
         fate = table.get(pair, {}).get("fate", "?")
