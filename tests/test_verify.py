@@ -54,17 +54,31 @@ def test_recovers_known_relative_pose(keyframes, verifier, j):
     assert edge.stats["free_space_violation"] < 0.05
 
 
-def test_depth_only_refinement_on_its_own_levels(keyframes):
-    """verify.refine_iterations sets the depth-only ICP's levels apart from the hybrid one's: the
-    finest level alone still recovers the revisit, and the edge differs from the default's (the
-    option is used, not ignored)."""
-    default = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 1, 0.9))
+def test_depth_only_refinement_on_its_own_levels(keyframes, monkeypatch):
+    """verify.refine_iterations gives the depth-only ICP its own pyramid levels, the hybrid one
+    keeping icp_iterations (read from the calls Open3D receives: two verifiers' edges differ in
+    the last digits anyway); the finest level alone still recovers the revisit."""
+    import open3d as o3d
+
+    odometry = o3d.t.pipelines.odometry
+    real = odometry.rgbd_odometry_multi_scale
+    calls = []
+
+    def recording(source, target, K, init, scale, depth_max, criteria, method, loss):
+        calls.append((method == odometry.Method.Hybrid, [c.max_iteration for c in criteria]))
+        return real(source, target, K, init, scale, depth_max, criteria, method, loss)
+
+    monkeypatch.setattr(odometry, "rgbd_odometry_multi_scale", recording)
     fine = Verifier(keyframes, VerifyConfig(refine_iterations=[3])).verify(LoopCandidate(0, 1, 0.9))
-    assert isinstance(fine, LoopEdge) and isinstance(default, LoopEdge)
+    assert isinstance(fine, LoopEdge)
+    assert calls and {tuple(c) for hybrid, c in calls if hybrid} == {tuple(VerifyConfig().icp_iterations)}
+    assert {tuple(c) for hybrid, c in calls if not hybrid} == {(3,)}
+    calls.clear()
+    Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 1, 0.9))
+    assert {tuple(c) for _, c in calls} == {tuple(VerifyConfig().icp_iterations)}  # empty: the same levels
     truth = np.linalg.inv(keyframes[0].pose) @ keyframes[1].pose
     error = np.linalg.inv(truth) @ fine.T_ij
     assert np.linalg.norm(error[:3, 3]) < 0.02 and rotation_angle_deg(error[:3, :3]) < 1.0
-    assert not np.allclose(fine.T_ij, default.T_ij, atol=1e-9)
 
 
 def test_free_space_violation_tells_a_correct_pose_from_a_wrong_one(keyframes):
@@ -220,9 +234,9 @@ def test_release_drops_the_caches_but_keeps_the_outcomes(keyframes):
     assert verifier.cost([(0, 1)]) == cost and not verifier._features
     fresh = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(0, 3, 0.5))
     after = verifier.verify(LoopCandidate(0, 3, 0.5))   # a new pair still verifies, recomputing
-    assert type(after) is type(fresh)
-    if isinstance(fresh, LoopEdge):  # to Open3D's heap-dependent digits (see _same_on_two_threads)
-        np.testing.assert_allclose(after.T_ij, fresh.T_ij, rtol=0, atol=5e-4)
+    assert isinstance(fresh, LoopEdge) and isinstance(after, LoopEdge), (fresh, after)  # pair (0, 3) verifies
+    # to Open3D's heap-dependent digits (see _same_on_two_threads)
+    np.testing.assert_allclose(after.T_ij, fresh.T_ij, rtol=0, atol=5e-4)
 
 
 def test_edge_trust_follows_the_cross_check_and_a_wide_gap_is_refused(keyframes):

@@ -59,12 +59,13 @@ class AcceptanceResult:
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
-    """6x6 adjoint of T (4x4) for (rotation, translation) twists: Ad(T) xi = log(T exp(xi) T^-1)."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.zeros((6, 6))
-    out[:3, :3] = R
-    out[3:, 3:] = R
-    out[3:, :3] = _skew(t) @ R
+    """6x6 adjoint of T (4x4) for (rotation, translation) twists: Ad(T) xi = log(T exp(xi) T^-1);
+    of a stack of poses (..., 4, 4) -> (..., 6, 6)."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = _skew(t) @ R
     return out
 
 
@@ -231,19 +232,6 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
     return result
 
 
-def _adjoints(T: np.ndarray) -> np.ndarray:
-    """:func:`adjoint` of a stack of poses (N, 4, 4) -> (N, 6, 6)."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    skew = np.zeros((len(T), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
-    out = np.zeros((len(T), 6, 6))
-    out[:, :3, :3] = R
-    out[:, 3:, 3:] = R
-    out[:, 3:, :3] = skew @ R
-    return out
-
-
 def _transpose(A: np.ndarray) -> np.ndarray:
     return np.swapaxes(A, -1, -2)
 
@@ -262,7 +250,7 @@ def _chain_between(chain: OdometryChain, starts: np.ndarray, ends: np.ndarray) -
     T, S = T[where], S[where]
     flip = np.flatnonzero(starts > ends)
     if len(flip):  # inverse(): (T^-1, Ad(T) Sigma Ad(T)^T)
-        A = _adjoints(T[flip])
+        A = adjoint(T[flip])
         S[flip] = A @ S[flip] @ _transpose(A)
         T[flip] = np.linalg.inv(T[flip])
     return T, S
@@ -287,10 +275,10 @@ def pairwise_d2(loops, chain: OdometryChain, covariances, chunk: int = 20000) ->
         T_ik, S_ik = _chain_between(chain, I[a], I[b])
         T_lj, S_lj = _chain_between(chain, J[b], J[a])
         # compose([(T_ik, S_ik), (T_b, cov_b), (T_lj, S_lj)]), from the right end as compose() does
-        A = _adjoints(np.linalg.inv(T_lj))
+        A = adjoint(np.linalg.inv(T_lj))
         T_tail = T_loop[b] @ T_lj
         cov = S_lj + A @ C_loop[b] @ _transpose(A)
-        A = _adjoints(np.linalg.inv(T_tail))
+        A = adjoint(np.linalg.inv(T_tail))
         cov = cov + A @ S_ik @ _transpose(A)
         T_pred = T_ik @ T_tail
         # mahalanobis2(T_pred, T_a, cov + cov_a)
@@ -351,4 +339,8 @@ def _largest_consistent_set(loops, candidates: list[int], chain: OdometryChain, 
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    """Cross-product matrices of vectors (..., 3) -> (..., 3, 3)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out

@@ -374,6 +374,7 @@ class Verifier:
         odometry = o3d.t.pipelines.odometry
         method = odometry.Method.Hybrid if hybrid else odometry.Method.PointToPlane
         distance = cfg.icp_max_distance * widen
+        levels = cfg.refine_iterations if cfg.refine_iterations and not hybrid else cfg.icp_iterations
         try:
             # Huber at the cut-off, i.e. L2 within it: Open3D warns that it "degenerates to L2",
             # which is the intent, so its warnings are kept off the user's terminal.
@@ -381,8 +382,7 @@ class Verifier:
                 result = odometry.rgbd_odometry_multi_scale(
                     source.rgbd, target.rgbd, o3c.Tensor(kf_source.intrinsics.matrix, o3c.float64),
                     o3c.Tensor(init), 1000.0, cfg.depth_max,
-                    [odometry.OdometryConvergenceCriteria(n) for n in
-                     (cfg.icp_iterations if hybrid or not cfg.refine_iterations else cfg.refine_iterations)],
+                    [odometry.OdometryConvergenceCriteria(n) for n in levels],
                     method, odometry.OdometryLossParams(distance, distance, 0.1),
                 )
         except RuntimeError as exc:  # a singular system: no correspondences
@@ -478,23 +478,29 @@ def point_to_plane_conditioning(source_depth: np.ndarray, target_depth: np.ndarr
         return 0.0
     points = points @ T[:3, :3].T + T[:3, 3]
     normals = normals @ T[:3, :3].T
-    k = intrinsics
-    z = points[:, 2]
-    front = z > 1e-6
-    u = np.full(len(z), -1, int)
-    v = np.full(len(z), -1, int)
-    u[front] = np.round(points[front, 0] * k.fx / z[front] + k.cx).astype(int)
-    v[front] = np.round(points[front, 1] * k.fy / z[front] + k.cy).astype(int)
-    h, w = target_depth.shape
-    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    found = np.zeros(len(z), bool)
+    u, v, inside = _pixels(points, intrinsics, target_depth.shape)
+    found = np.zeros(len(points), bool)
     d = target_depth[v[inside], u[inside]]
-    found[inside] = (d > 0) & (np.abs(d - z[inside]) < max_distance)
+    found[inside] = (d > 0) & (np.abs(d - points[inside, 2]) < max_distance)
     if found.sum() < 10:
         return 0.0
     n = normals[found]
     eig = np.linalg.eigvalsh(n.T @ n)
     return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
+
+
+def _pixels(points: np.ndarray, intrinsics, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest pixel (u, v) of camera-frame points (N, 3) seen through ``intrinsics``, and which
+    of them lie in front of the camera and inside an image of ``shape`` (u, v are -1 elsewhere)."""
+    k = intrinsics
+    z = points[:, 2]
+    front = z > 1e-6
+    u = np.full(len(z), -1, np.int64)
+    v = np.full(len(z), -1, np.int64)
+    u[front] = np.round(points[front, 0] * k.fx / z[front] + k.cx)
+    v[front] = np.round(points[front, 1] * k.fy / z[front] + k.cy)
+    h, w = shape
+    return u, v, front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
 
 
 def free_space_violation(source_depth: np.ndarray, target_depth: np.ndarray, intrinsics, T: np.ndarray,
@@ -510,20 +516,12 @@ def free_space_violation(source_depth: np.ndarray, target_depth: np.ndarray, int
     correct pose has few violations however small the overlap (a place seen from the far side
     shares 15-20 % of its pixels); a wrong one that ICP has pulled onto some surface has many.
     Returns violations / (violations + consistent), 1.0 where no pixel is known to either."""
-    d = source_depth[::step, ::step]
-    rows, cols = np.nonzero((d > 0) & (d < depth_max))
-    z = d[rows, cols]
-    k = intrinsics
-    points = np.stack([(cols * step - k.cx) * z / k.fx, (rows * step - k.cy) * z / k.fy, z], axis=1)
+    rows, cols = np.mgrid[0:source_depth.shape[0]:step, 0:source_depth.shape[1]:step]
+    points, _ = backproject(np.stack([cols.ravel(), rows.ravel()], axis=1),
+                            np.where(source_depth < depth_max, source_depth, 0.0), intrinsics)
     points = points @ T[:3, :3].T + T[:3, 3]
-    zt = points[:, 2]
-    ahead = zt > 1e-3
-    u = np.round(points[ahead, 0] * k.fx / zt[ahead] + k.cx).astype(np.int64)
-    v = np.round(points[ahead, 1] * k.fy / zt[ahead] + k.cy).astype(np.int64)
-    zt = zt[ahead]
-    h, w = target_depth.shape
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, zt = u[inside], v[inside], zt[inside]
+    u, v, inside = _pixels(points, intrinsics, target_depth.shape)
+    u, v, zt = u[inside], v[inside], points[inside, 2]
     seen = target_depth[v, u]
     known = (seen > 0) & (seen < depth_max)
     nearest = np.where((target_depth > 0) & (target_depth < depth_max), target_depth, np.inf).astype(np.float32)
