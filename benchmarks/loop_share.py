@@ -1,15 +1,20 @@
-"""`pose_graph.loop_share_radius` on the same verified loops: ATE per mode and radius.
+"""Pose-graph settings on the same verified loops: ATE per mode and setting (by default
+`pose_graph.loop_share_radius`; `--vary KEY=V1,V2,...` for any `pose_graph` key).
 
 Per dataset (default config plus --set overrides), the pipeline's own stages as `slam-app
 compare` runs them: one tracking, one description and one verifier shared by the modes, each
 mode's loops detected and verified within its budget (`slam.pipeline.find_loops`); then every
-mode's loops are optimised with each radius (:func:`slam.backend.pose_graph.optimise_keyframes`,
+mode's loops are optimised with each setting (:func:`slam.backend.pose_graph.optimise_keyframes`,
 the pipeline's own call) and the ATE of the propagated trajectory, the loops kept and the kept
 ones more than 10 cm / 5 deg off the ground truth are printed. Because the verification budget
-is a time, two runs may verify different loops; the radii are compared on one run's loops.
+is a time, two runs may verify different loops; the settings are compared on one run's loops.
+`--keep FILE` pickles the tracking and the loops (one dataset), and a later run with the same
+file re-optimises them without tracking or verifying again.
 
     python benchmarks/loop_share.py tum_fr1_rpy
-    python benchmarks/loop_share.py synth:office --size 320x240 --radii 0,3,6,10
+    python benchmarks/loop_share.py synth:office --size 320x240 --vary loop_share_radius=0,3,6,10
+    python benchmarks/loop_share.py synth:apartment --size 320x240 --seed 1 --keep /tmp/apt1.pkl \
+        --vary preference_loop_closure=0.5,1,2
 """
 
 from __future__ import annotations
@@ -26,13 +31,19 @@ from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("datasets", nargs="+")
-    parser.add_argument("--radii", default="0,3,6,10")
+    parser.add_argument("--vary", default="loop_share_radius=0,3,6,10", metavar="KEY=V1,V2,...",
+                        help="a pose_graph setting and its values")
+    parser.add_argument("--seed", type=int, default=0, help="walk seed of synthetic scenes")
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="pickle of the tracking and loops: written if absent, else read (one dataset)")
     parser.add_argument("--size", default="640x480", help="render size of synthetic scenes")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
     args = parser.parse_args()
 
-    from slam.config import load_config
+    import pickle
+
+    from slam.config import PoseGraphConfig, load_config
     from slam.io import open_dataset
     from slam.pipeline import (describe, false_edges, find_loops, keyframe_features, new_verifier, odometry_edges,
                                prepare, relative_pose_errors, track)
@@ -41,41 +52,55 @@ def main() -> None:
     print(machine_line(), f"commit {commit()}", flush=True)
     out = args.out or Path(tempfile.mkdtemp(prefix="loop_share-"))
     width, height = (int(v) for v in args.size.split("x"))
-    radii = [int(r) for r in args.radii.split(",")]
+    key, _, values = args.vary.partition("=")
+    field = PoseGraphConfig.model_fields.get(key)
+    if field is None or not values:
+        parser.error(f"--vary: {key!r} is not a pose_graph setting (KEY=V1,V2,...)")
+    kind = type(field.default) if field.default is not None else float
+    settings = [kind(v) for v in values.split(",")]
+    if args.keep and len(args.datasets) != 1:
+        parser.error("--keep holds one dataset")
     modes = ("retrieval", "bow", "hierarchical")
-    print("| dataset | radius | " + " | ".join(f"{m} ATE (m) / kept / false kept" for m in modes) + " |")
+    print(f"| dataset | {key} | " + " | ".join(f"{m} ATE (m) / kept / false kept" for m in modes) + " |")
     print("|---|---|---|---|---|")
     for spec in args.datasets:
-        folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides)
-        config = load_config(None, overrides)
-        dataset = open_dataset(folder, config.dataset)
-        prepare(config)
-        timings: dict = {}
-        features = keyframe_features(config)
-        try:
-            tracking = track(dataset, config, False, timings, features)
-            descriptors = describe(tracking.keyframes, config, out / "cache" / spec.replace(":", "_"), False,
-                                   timings, features)
-            verifier = new_verifier(tracking.keyframes, config, descriptors, features)
-            loops = {}
-            for mode in modes:
-                mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
-                loops[mode], _ = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False, dict(timings))
-        finally:
-            features.close()
-        odometry = odometry_edges(tracking, config.pose_graph)
-        gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
-        false = {mode: false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in loops[mode]},
-                                                        tracking.keyframes, dataset), config) for mode in modes}
+        if args.keep and args.keep.is_file():
+            config, tracking, odometry, loops, false, gt = pickle.loads(args.keep.read_bytes())
+        else:
+            folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides, seed=args.seed)
+            config = load_config(None, overrides)
+            dataset = open_dataset(folder, config.dataset)
+            prepare(config)
+            timings: dict = {}
+            features = keyframe_features(config)
+            try:
+                tracking = track(dataset, config, False, timings, features)
+                descriptors = describe(tracking.keyframes, config, out / "cache" / spec.replace(":", "_"), False,
+                                       timings, features)
+                verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+                loops = {}
+                for mode in modes:
+                    mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
+                    loops[mode], _ = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
+                                                dict(timings))
+            finally:
+                features.close()
+            odometry = odometry_edges(tracking, config.pose_graph)
+            gt = Trajectory(dataset.timestamps[dataset.has_ground_truth],
+                            dataset.frame_poses[dataset.has_ground_truth])
+            false = {mode: false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in loops[mode]},
+                                                            tracking.keyframes, dataset), config) for mode in modes}
+            if args.keep:
+                args.keep.write_bytes(pickle.dumps((config, tracking, odometry, loops, false, gt)))
 
-        for radius in radii:
-            pose_graph = config.pose_graph.model_copy(update={"loop_share_radius": radius})
+        for value in settings:
+            pose_graph = config.pose_graph.model_copy(update={key: value})
             cells = []
             for mode in modes:
                 ate, result = optimised_ate(tracking, odometry, loops[mode], pose_graph, gt)
                 kept = set(result.kept_loops)
                 cells.append(f"{ate:.4f} / {len(kept)} / {len(kept & false[mode])}")
-            print(f"| {spec} | {radius} | " + " | ".join(cells) + " |", flush=True)
+            print(f"| {spec} | {value} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
