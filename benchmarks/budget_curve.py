@@ -1,0 +1,144 @@
+"""What the verification budget costs each loop mode: every candidate of every mode verified
+once, then each mode's own order replayed under budgets of 1, 2, 4, ... times the default.
+
+Per dataset (default config plus --set overrides): the pipeline's own stages as `slam-app
+compare` runs them (one tracking, one description, one verifier shared by the modes); each mode's
+candidates detected and put in its verification order (`slam.pipeline.select_for_verification`,
+`verify.order`); then the union of all modes' candidates verified with no budget. A pair's outcome
+does not depend on when it is verified, so the budget can be replayed afterwards: a mode's order
+is walked, each pair charged what it cost (its features once per keyframe, as
+`Verifier.cost` charges them), until the budget is spent, and the verified edges are optimised
+as the pipeline does (`slam.backend.pose_graph.optimise_keyframes`). The default budget (x1)
+replays what `slam-app compare` would verify on the same machine at the same load; "all" is every
+candidate. Printed per mode and budget: candidates tried, edges verified and kept, kept edges
+more than 10 cm / 5 deg off the ground truth, true kept edges at 90-180 deg, keyframes touched by
+a kept edge, and the ATE RMSE.
+
+    python benchmarks/budget_curve.py synth:office:1538 --size 320x240 --seeds 0,1
+    python benchmarks/budget_curve.py tum_fr1_rpy --multiples 1,2,4,all
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import commit, dataset_folder, format_table, machine_line, optimised_ate  # noqa: E402
+
+MODES = ("retrieval", "bow", "hierarchical")
+
+
+def replay(order: list[tuple[int, int]], budget_s: float, verifier) -> list[tuple[int, int]]:
+    """The prefix of ``order`` the pipeline would try within ``budget_s`` (0: all): a candidate
+    is started while the pairs done so far cost less than the budget (Verifier.verify_queue)."""
+    if not budget_s:
+        return list(order)
+    spent, touched, tried = 0.0, set(), []
+    for pair in order:
+        if spent >= budget_s:
+            break
+        spent += verifier.pair_seconds.get(pair, 0.0)
+        spent += sum(verifier.feature_seconds.get(k, 0.0) for k in pair if k not in touched)
+        touched.update(pair)
+        tried.append(pair)
+    return tried
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="+")
+    parser.add_argument("--size", default="640x480", help="render size of synthetic scenes")
+    parser.add_argument("--seeds", default="0", help="walk seeds of synthetic scenes (comma-separated)")
+    parser.add_argument("--multiples", default="1,2,4,10,all",
+                        help="budgets as multiples of the default one (all: every candidate)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
+    args = parser.parse_args()
+
+    import numpy as np
+
+    from slam.config import load_config
+    from slam.eval.loops import ground_truth_loops
+    from slam.frontend.loops import detect_loops
+    from slam.io import open_dataset
+    from slam.pipeline import (describe, false_edges, keyframe_features, new_verifier, odometry_edges, prepare,
+                               relative_pose_errors, select_for_verification, track, verification_budget)
+    from slam.types import LoopCandidate, LoopEdge, Trajectory
+
+    print(machine_line(), f"commit {commit()}", flush=True)
+    out = args.out or Path(tempfile.mkdtemp(prefix="budget_curve-"))
+    width, height = (int(v) for v in args.size.split("x"))
+    multiples = [0.0 if m == "all" else float(m) for m in args.multiples.split(",")]
+    rows = []
+    for spec in args.datasets:
+        seeds = [int(s) for s in args.seeds.split(",")] if spec.startswith("synth:") else [0]
+        for seed in seeds:
+            name = f"{spec}:seed{seed}" if spec.startswith("synth:") else spec
+            folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides, seed=seed)
+            config = load_config(None, overrides)
+            dataset = open_dataset(folder, config.dataset)
+            prepare(config)
+            timings: dict = {}
+            features = keyframe_features(config)
+            try:
+                tracking = track(dataset, config, False, timings, features)
+                descriptors = describe(tracking.keyframes, config, out / "cache" / name.replace(":", "_"), False,
+                                       timings, features)
+                verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+                orders, union = {}, {}
+                for mode in MODES:
+                    mode_loops = config.loops.model_copy(update={"mode": mode})
+                    detection = detect_loops(mode, tracking.keyframes, descriptors, mode_loops)
+                    vcfg = config.verify
+                    chosen = select_for_verification(detection.candidates,
+                                                     vcfg.max_candidates or len(detection.candidates),
+                                                     vcfg.suppression_radius, vcfg.order)
+                    orders[mode] = [(c.i, c.j) for c in chosen]
+                    for c in chosen:
+                        union.setdefault((c.i, c.j), LoopCandidate(c.i, c.j, c.score))
+                start = time.perf_counter()
+                results = {(c.i, c.j): r for c, r in verifier.verify_queue(list(union.values()), 0.0,
+                                                                          config.verify.workers)}
+                print(f"# {name}: {len(tracking.keyframes)} keyframes, tracking {timings['tracking']:.1f} s, "
+                      f"{len(union)} candidates verified in {time.perf_counter() - start:.1f} s "
+                      f"({verifier.cost(list(union)):.1f} s charged)", flush=True)
+            finally:
+                features.close()
+            odometry = odometry_edges(tracking, config.pose_graph)
+            gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
+            gt_poses = np.array([dataset.frame_poses[kf.frame_index] if dataset.has_ground_truth[kf.frame_index]
+                                 else np.full((4, 4), np.nan) for kf in tracking.keyframes])
+            loop_gt = ground_truth_loops(tracking.keyframes, gt_poses, config.loop_eval)
+            edges_all = [r for r in results.values() if isinstance(r, LoopEdge)]
+            wrong = false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in edges_all}, tracking.keyframes,
+                                                     dataset), config)
+            judged = set(relative_pose_errors({(e.i, e.j): e.T_ij for e in edges_all}, tracking.keyframes, dataset))
+            default_budget = verification_budget(config.verify, timings["tracking"])
+            for mode in MODES:
+                for multiple in multiples:
+                    budget = default_budget * multiple
+                    tried = replay(orders[mode], budget, verifier)
+                    edges = [results[p] for p in tried if isinstance(results[p], LoopEdge)]
+                    ate, result = optimised_ate(tracking, odometry, edges, config.pose_graph, gt)
+                    kept = set(result.kept_loops)
+                    true_kept = [p for p in kept if p in judged and p not in wrong]
+                    wide = sum(1 for i, j in true_kept if loop_gt.knows(i) and loop_gt.knows(j)
+                               and loop_gt.angle(i, j) >= 90.0)
+                    rows.append([name, mode, "all" if not multiple else f"x{multiple:g}",
+                                 "-" if not multiple else f"{budget:.1f}", f"{len(tried)} / {len(orders[mode])}",
+                                 len(edges), len(kept), len(kept & wrong), wide,
+                                 len({k for p in kept for k in p}), f"{ate:.4f}"])
+                print(format_table(["dataset", "mode", "budget", "budget (s)", "tried / candidates", "verified",
+                                    "kept", "false kept", "true kept 90-180 deg", "keyframes touched",
+                                    "ATE RMSE (m)"], [r for r in rows if r[0] == name and r[1] == mode]), flush=True)
+    print()
+    print(format_table(["dataset", "mode", "budget", "budget (s)", "tried / candidates", "verified", "kept",
+                        "false kept", "true kept 90-180 deg", "keyframes touched", "ATE RMSE (m)"], rows))
+
+
+if __name__ == "__main__":
+    main()
