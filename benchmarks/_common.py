@@ -10,6 +10,7 @@ import os
 import platform
 import subprocess
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -184,3 +185,33 @@ def dataset_folder(spec: str, out: Path, width: int, height: int, overrides: lis
             return folder, [*SMALL_RENDER_OVERRIDES, *overrides]
         return folder, list(overrides)
     return (Path(spec) if Path(spec).is_dir() else data_dir() / spec), list(overrides)
+
+
+@contextmanager
+def shared_stages(spec: str, out: Path, width: int, height: int, overrides: list[str], seed: int = 0,
+                  name: str | None = None):
+    """The stages `slam-app compare` shares between its loop modes, for ``spec`` (see
+    :func:`dataset_folder`): the config, dataset, tracking (with the description's RootSIFT and
+    the fallback features extracted beside it), descriptors (cached in ``out/cache/NAME``) and one
+    verifier, as a namespace with ``timings``; the feature worker is stopped on leaving."""
+    from types import SimpleNamespace
+
+    from slam.config import load_config
+    from slam.io import open_dataset
+    from slam.pipeline import describe, keyframe_features, new_verifier, prepare, track
+
+    folder, overrides = dataset_folder(spec, out / "data", width, height, overrides, seed=seed)
+    config = load_config(None, overrides)
+    dataset = open_dataset(folder, config.dataset)
+    prepare(config)
+    timings: dict = {}
+    features = keyframe_features(config)
+    try:
+        tracking = track(dataset, config, False, timings, features)
+        descriptors = describe(tracking.keyframes, config, out / "cache" / (name or spec).replace(":", "_"), False,
+                               timings, features)
+        verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+        yield SimpleNamespace(config=config, dataset=dataset, tracking=tracking, descriptors=descriptors,
+                              verifier=verifier, timings=timings)
+    finally:
+        features.close()

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, dataset_folder, format_table, machine_line, optimised_ate  # noqa: E402
+from _common import commit, format_table, machine_line, optimised_ate, shared_stages  # noqa: E402
 
 MODES = ("retrieval", "bow", "hierarchical")
 
@@ -61,12 +61,9 @@ def main() -> None:
 
     import numpy as np
 
-    from slam.config import load_config
     from slam.eval.loops import ground_truth_loops
     from slam.frontend.loops import detect_loops
-    from slam.io import open_dataset
-    from slam.pipeline import (describe, false_edges, keyframe_features, new_verifier, odometry_edges, prepare,
-                               relative_pose_errors, select_for_verification, track, verification_budget)
+    from slam.pipeline import false_edges, odometry_edges, relative_pose_errors, select_for_verification, verification_budget
     from slam.types import LoopCandidate, LoopEdge, Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -78,21 +75,13 @@ def main() -> None:
         seeds = [int(s) for s in args.seeds.split(",")] if spec.startswith("synth:") else [0]
         for seed in seeds:
             name = f"{spec}:seed{seed}" if spec.startswith("synth:") else spec
-            folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides, seed=seed)
-            config = load_config(None, overrides)
-            dataset = open_dataset(folder, config.dataset)
-            prepare(config)
-            timings: dict = {}
-            features = keyframe_features(config)
-            try:
-                tracking = track(dataset, config, False, timings, features)
-                descriptors = describe(tracking.keyframes, config, out / "cache" / name.replace(":", "_"), False,
-                                       timings, features)
-                verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+            with shared_stages(spec, out, width, height, args.overrides, seed=seed, name=name) as run:
+                config, dataset, tracking, verifier, timings = (run.config, run.dataset, run.tracking, run.verifier,
+                                                                run.timings)
                 orders, union = {}, {}
                 for mode in MODES:
                     mode_loops = config.loops.model_copy(update={"mode": mode})
-                    detection = detect_loops(mode, tracking.keyframes, descriptors, mode_loops)
+                    detection = detect_loops(mode, tracking.keyframes, run.descriptors, mode_loops)
                     vcfg = config.verify
                     chosen = select_for_verification(detection.candidates,
                                                      vcfg.max_candidates or len(detection.candidates),
@@ -106,8 +95,6 @@ def main() -> None:
                 print(f"# {name}: {len(tracking.keyframes)} keyframes, tracking {timings['tracking']:.1f} s, "
                       f"{len(union)} candidates verified in {time.perf_counter() - start:.1f} s "
                       f"({verifier.cost(list(union)):.1f} s charged)", flush=True)
-            finally:
-                features.close()
             odometry = odometry_edges(tracking, config.pose_graph)
             gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
             gt_poses = np.array([dataset.frame_poses[kf.frame_index] if dataset.has_ground_truth[kf.frame_index]

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa: E402
+from _common import commit, machine_line, optimised_ate, shared_stages  # noqa: E402
 
 
 def main() -> None:
@@ -49,10 +49,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from slam.compare import _loop_ground_truth
-    from slam.config import load_config
-    from slam.io import open_dataset
-    from slam.pipeline import (describe, false_edges, find_loops, keyframe_features, new_verifier, odometry_edges,
-                               prepare, relative_pose_errors, select_for_verification, track)
+    from slam.pipeline import false_edges, find_loops, odometry_edges, relative_pose_errors, select_for_verification
     from slam.types import LoopEdge, Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -62,27 +59,16 @@ def main() -> None:
     print("| dataset | loops | pairs | ATE RMSE (m) |")
     print("|---|---|---|---|")
     for spec in args.datasets:
-        folder, overrides = dataset_folder(spec, out / "data", width, height,
-                                           [*args.overrides, "verify.budget_s=0", f"verify.max_candidates={args.n}"],
-                                           seed=args.seed)
-        config = load_config(None, overrides)
-        dataset = open_dataset(folder, config.dataset)
-        prepare(config)
-        features = keyframe_features(config)
-        verified = {}
-        try:
-            tracking = track(dataset, config, False, {}, features)
-            descriptors = describe(tracking.keyframes, config, out / "cache" / spec.replace(":", "_"), False, {},
-                                   features)
-            verifier = new_verifier(tracking.keyframes, config, descriptors, features)
-            candidates = {}
+        verified, candidates = {}, {}
+        with shared_stages(spec, out, width, height,
+                           [*args.overrides, "verify.budget_s=0", f"verify.max_candidates={args.n}"],
+                           seed=args.seed) as run:
+            config, dataset, tracking = run.config, run.dataset, run.tracking
             for mode in modes:
                 mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
-                verified[mode], report = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
-                                                    {"tracking": 0.0})
+                verified[mode], report = find_loops(tracking.keyframes, run.descriptors, run.verifier, mode_config,
+                                                    False, {"tracking": 0.0})
                 candidates[mode] = report.get("candidate_list", [])
-        finally:
-            features.close()
         truth = _loop_ground_truth(dataset, tracking, config)
         if truth is None:
             raise SystemExit(f"{spec}: no ground truth to judge by")

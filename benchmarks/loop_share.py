@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import commit, dataset_folder, machine_line, optimised_ate  # noqa: E402
+from _common import commit, machine_line, optimised_ate, shared_stages  # noqa: E402
 
 
 def main() -> None:
@@ -43,10 +43,8 @@ def main() -> None:
 
     import pickle
 
-    from slam.config import PoseGraphConfig, load_config
-    from slam.io import open_dataset
-    from slam.pipeline import (describe, false_edges, find_loops, keyframe_features, new_verifier, odometry_edges,
-                               prepare, relative_pose_errors, track)
+    from slam.config import PoseGraphConfig
+    from slam.pipeline import false_edges, find_loops, odometry_edges, relative_pose_errors
     from slam.types import Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -67,24 +65,13 @@ def main() -> None:
         if args.keep and args.keep.is_file():
             config, tracking, odometry, loops, false, gt = pickle.loads(args.keep.read_bytes())
         else:
-            folder, overrides = dataset_folder(spec, out / "data", width, height, args.overrides, seed=args.seed)
-            config = load_config(None, overrides)
-            dataset = open_dataset(folder, config.dataset)
-            prepare(config)
-            timings: dict = {}
-            features = keyframe_features(config)
-            try:
-                tracking = track(dataset, config, False, timings, features)
-                descriptors = describe(tracking.keyframes, config, out / "cache" / spec.replace(":", "_"), False,
-                                       timings, features)
-                verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+            with shared_stages(spec, out, width, height, args.overrides, seed=args.seed) as run:
+                config, dataset, tracking = run.config, run.dataset, run.tracking
                 loops = {}
                 for mode in modes:
                     mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
-                    loops[mode], _ = find_loops(tracking.keyframes, descriptors, verifier, mode_config, False,
-                                                dict(timings))
-            finally:
-                features.close()
+                    loops[mode], _ = find_loops(tracking.keyframes, run.descriptors, run.verifier, mode_config, False,
+                                                dict(run.timings))
             odometry = odometry_edges(tracking, config.pose_graph)
             gt = Trajectory(dataset.timestamps[dataset.has_ground_truth],
                             dataset.frame_poses[dataset.has_ground_truth])
