@@ -741,6 +741,14 @@ class NoisyOdometryConfig(_Closed):
                     "covariance (the backend knows how noisy its odometry is), 'depth' = what the tracker "
                     "would report from the depth images (it trusts the odometry as a real run does)",
     )
+    verify_all: bool = Field(
+        True,
+        description="verify every candidate of each mode (verify.budget_s = 0; verify.max_candidates still "
+                    "caps), as the paper's experiment compares the modes' loop sets; false: the verification "
+                    "budget of a SLAM run (here its 10 s floor, the experiment has no tracking time). Measured "
+                    "on the rendered office and apartment walks (benchmarks/README.md, session 17): within the "
+                    "budget the modes end level, with every candidate hierarchical is below both baselines on all four",
+    )
 
 
 class ExperimentConfig(_Closed):

@@ -99,13 +99,17 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
         files = {"config": atomic_write_text(out_dir / "config.yaml", dump_config(config))}
         noise = config.experiment.noisy_odometry
         tables: dict[str, dict[str, dict]] = {}
+        loop_config = config
+        if noise.verify_all:
+            loop_config = config.model_copy(update={"verify": config.verify.model_copy(update={"budget_s": 0.0})})
+            log.info("noisy-odometry: every candidate verified (experiment.noisy_odometry.verify_all)")
 
         # 1. ground-truth keyframes, noisy odometry
         keyframes = keyframes_from_poses(dataset, dataset.frame_poses, config.tracking, progress)
         if len(keyframes) < 3:
             raise SlamError(f"only {len(keyframes)} keyframes on the ground-truth poses: too few for the experiment")
         gt = np.array([kf.pose for kf in keyframes])
-        edges = _loops_per_mode(keyframes, modes, config, out_dir / "cache", progress)
+        edges = _loops_per_mode(keyframes, modes, loop_config, out_dir / "cache", progress)
         if noise.information == "noise":
             info = [noise_information(noise)] * (len(keyframes) - 1)
         else:
@@ -137,7 +141,8 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
                 tracked = np.array([kf.pose for kf in tracking.keyframes])
                 gt_tracked = np.array([dataset.frame_poses[kf.frame_index] for kf in tracking.keyframes])
                 odometry = odometry_edges(tracking, config.pose_graph)
-                tracked_edges = _loops_per_mode(tracking.keyframes, modes, config, out_dir / "cache-tracked", progress)
+                tracked_edges = _loops_per_mode(tracking.keyframes, modes, loop_config, out_dir / "cache-tracked",
+                                                progress)
                 real_rows: dict[str, list] = {TRACKED_ROW: [ape_stats(tracked[usable], gt_tracked[usable])]}
                 real_kept = {}
                 _write_keyframes(out_dir / "real_odometry" / "tracking.tum", tracking.keyframes, tracked)
@@ -230,7 +235,8 @@ def format_experiment(tables: dict[str, dict[str, dict]], noise: NoisyOdometryCo
     titles = {"noisy_odometry": f"Ground-truth odometry + noise (translation N({noise.translation_mean}, "
                                 f"{noise.translation_sigma}) m, rotation N({noise.rotation_mean_deg}, "
                                 f"{noise.rotation_sigma_deg}) deg per step and axis; {_seed_text(noise)}; "
-                                f"{keyframes} keyframes)",
+                                f"{keyframes} keyframes"
+                                f"{'; every candidate verified' if noise.verify_all else ''})",
               "real_odometry": "The dataset's own (tracked) odometry"}
     lines = []
     for key, table in tables.items():

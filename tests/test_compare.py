@@ -214,6 +214,29 @@ def test_noisy_odometry_experiment_end_to_end(room, tmp_path):
     assert "APE mean" in (tmp_path / "exp" / "noisy_odometry.md").read_text()
 
 
+def test_noisy_odometry_verifies_every_candidate_unless_told_to_use_the_budget(room, tmp_path, monkeypatch):
+    """The experiment compares the modes' loop sets: by default no time budget cuts them short
+    (verify.budget_s 0 for its loops, on the ground-truth keyframes and on the tracked ones)."""
+    import slam.experiment as experiment
+
+    budgets = []
+
+    def loops_per_mode(keyframes, modes, config, cache_dir, progress):
+        budgets.append((config.verify.budget_s, config.verify.max_candidates))
+        return {mode: [] for mode in modes}
+
+    monkeypatch.setattr(experiment, "_loops_per_mode", loops_per_mode)
+    common = [*FAST, "experiment.noisy_odometry.seeds=1", "verify.budget_s=7", "verify.max_candidates=9"]
+    for verify_all in (True, False):
+        budgets.clear()
+        config = load_config(None, [*common, f"experiment.noisy_odometry.verify_all={str(verify_all).lower()}"])
+        noisy_odometry_experiment(open_dataset(room, config.dataset), config, ["retrieval"],
+                                  tmp_path / f"exp-{verify_all}", progress=False)
+        assert budgets == [(0.0, 9), (0.0, 9)] if verify_all else budgets == [(7.0, 9), (7.0, 9)], budgets
+    assert "every candidate verified" in (tmp_path / "exp-True" / "noisy_odometry.md").read_text()
+    assert "every candidate verified" not in (tmp_path / "exp-False" / "noisy_odometry.md").read_text()
+
+
 def test_noisy_odometry_needs_ground_truth(room, tmp_path):
     import shutil
 
