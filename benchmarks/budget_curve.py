@@ -33,19 +33,19 @@ MODES = ("retrieval", "bow", "hierarchical")
 
 
 def replay(order: list[tuple[int, int]], budget_s: float, verifier) -> list[tuple[int, int]]:
-    """The prefix of ``order`` the pipeline would try within ``budget_s`` (0: all): a candidate
-    is started while the pairs done so far cost less than the budget (Verifier.verify_queue)."""
+    """The prefix of ``order`` the pipeline would try within ``budget_s`` (0: all): candidate k
+    is started while ``verifier.cost`` of the k before it is below the budget, as
+    Verifier.verify_queue decides (the cost only grows along the order: a bisection)."""
     if not budget_s:
         return list(order)
-    spent, touched, tried = 0.0, set(), []
-    for pair in order:
-        if spent >= budget_s:
-            break
-        spent += verifier.pair_seconds.get(pair, 0.0)
-        spent += sum(verifier.feature_seconds.get(k, 0.0) for k in pair if k not in touched)
-        touched.update(pair)
-        tried.append(pair)
-    return tried
+    lo, hi = 0, len(order)  # the longest prefix whose cost is below the budget has lo pairs
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if verifier.cost(order[:mid]) < budget_s:
+            lo = mid
+        else:
+            hi = mid - 1
+    return list(order[:lo + 1])
 
 
 def main() -> None:
@@ -59,9 +59,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
     args = parser.parse_args()
 
-    import numpy as np
 
-    from slam.eval.loops import ground_truth_loops
+    from slam.compare import _loop_ground_truth
     from slam.frontend.loops import detect_loops
     from slam.pipeline import false_edges, odometry_edges, relative_pose_errors, select_for_verification, verification_budget
     from slam.types import LoopCandidate, LoopEdge, Trajectory
@@ -97,13 +96,12 @@ def main() -> None:
                       f"({verifier.cost(list(union)):.1f} s charged)", flush=True)
             odometry = odometry_edges(tracking, config.pose_graph)
             gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
-            gt_poses = np.array([dataset.frame_poses[kf.frame_index] if dataset.has_ground_truth[kf.frame_index]
-                                 else np.full((4, 4), np.nan) for kf in tracking.keyframes])
-            loop_gt = ground_truth_loops(tracking.keyframes, gt_poses, config.loop_eval)
-            edges_all = [r for r in results.values() if isinstance(r, LoopEdge)]
-            wrong = false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in edges_all}, tracking.keyframes,
-                                                     dataset), config)
-            judged = set(relative_pose_errors({(e.i, e.j): e.T_ij for e in edges_all}, tracking.keyframes, dataset))
+            loop_gt = _loop_ground_truth(dataset, tracking, config)
+            if loop_gt is None:
+                raise SystemExit(f"{spec}: no ground truth to judge the loops by")
+            errors = relative_pose_errors({p: r.T_ij for p, r in results.items() if isinstance(r, LoopEdge)},
+                                          tracking.keyframes, dataset)
+            wrong = false_edges(errors, config)
             default_budget = verification_budget(config.verify, timings["tracking"])
             for mode in MODES:
                 for multiple in multiples:
@@ -112,7 +110,7 @@ def main() -> None:
                     edges = [results[p] for p in tried if isinstance(results[p], LoopEdge)]
                     ate, result = optimised_ate(tracking, odometry, edges, config.pose_graph, gt)
                     kept = set(result.kept_loops)
-                    true_kept = [p for p in kept if p in judged and p not in wrong]
+                    true_kept = [p for p in kept if p in errors and p not in wrong]
                     wide = sum(1 for i, j in true_kept if loop_gt.knows(i) and loop_gt.knows(j)
                                and loop_gt.angle(i, j) >= 90.0)
                     rows.append([name, mode, "all" if not multiple else f"x{multiple:g}",
