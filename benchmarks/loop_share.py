@@ -43,7 +43,11 @@ def main() -> None:
 
     import pickle
 
+    import yaml
+    from pydantic import ValidationError
+
     from slam.config import PoseGraphConfig
+    from slam.io.atomic import atomic_write_bytes
     from slam.pipeline import false_edges, find_loops, odometry_edges, relative_pose_errors
     from slam.types import Trajectory
 
@@ -51,11 +55,9 @@ def main() -> None:
     out = args.out or Path(tempfile.mkdtemp(prefix="loop_share-"))
     width, height = (int(v) for v in args.size.split("x"))
     key, _, values = args.vary.partition("=")
-    field = PoseGraphConfig.model_fields.get(key)
-    if field is None or not values:
+    if key not in PoseGraphConfig.model_fields or not values:
         parser.error(f"--vary: {key!r} is not a pose_graph setting (KEY=V1,V2,...)")
-    kind = type(field.default) if field.default is not None else float
-    settings = [kind(v) for v in values.split(",")]
+    values = [yaml.safe_load(v) for v in values.split(",")]  # parsed as --set parses a value
     if args.keep and len(args.datasets) != 1:
         parser.error("--keep holds one dataset")
     modes = ("retrieval", "bow", "hierarchical")
@@ -63,7 +65,9 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for spec in args.datasets:
         if args.keep and args.keep.is_file():
-            config, tracking, odometry, loops, false, gt = pickle.loads(args.keep.read_bytes())
+            kept_spec, config, tracking, loops, false, gt = pickle.loads(args.keep.read_bytes())
+            if kept_spec != spec:
+                raise SystemExit(f"--keep {args.keep} holds {kept_spec}, not {spec}")
         else:
             with shared_stages(spec, out, width, height, args.overrides, seed=args.seed) as run:
                 config, dataset, tracking = run.config, run.dataset, run.tracking
@@ -72,16 +76,19 @@ def main() -> None:
                     mode_config = config.model_copy(update={"loops": config.loops.model_copy(update={"mode": mode})})
                     loops[mode], _ = find_loops(tracking.keyframes, run.descriptors, run.verifier, mode_config, False,
                                                 dict(run.timings))
-            odometry = odometry_edges(tracking, config.pose_graph)
             gt = Trajectory(dataset.timestamps[dataset.has_ground_truth],
                             dataset.frame_poses[dataset.has_ground_truth])
             false = {mode: false_edges(relative_pose_errors({(e.i, e.j): e.T_ij for e in loops[mode]},
                                                             tracking.keyframes, dataset), config) for mode in modes}
             if args.keep:
-                args.keep.write_bytes(pickle.dumps((config, tracking, odometry, loops, false, gt)))
+                atomic_write_bytes(args.keep, pickle.dumps((spec, config, tracking, loops, false, gt)))
 
-        for value in settings:
-            pose_graph = config.pose_graph.model_copy(update={key: value})
+        for value in values:
+            try:
+                pose_graph = PoseGraphConfig.model_validate({**config.pose_graph.model_dump(), key: value})
+            except ValidationError as exc:
+                raise SystemExit(f"--vary {key}={value!r}: {exc.errors()[0]['msg']}")
+            odometry = odometry_edges(tracking, pose_graph)  # its information follows the setting too
             cells = []
             for mode in modes:
                 ate, result = optimised_ate(tracking, odometry, loops[mode], pose_graph, gt)
