@@ -232,7 +232,8 @@ def test_noisy_odometry_verifies_every_candidate_unless_told_to_use_the_budget(r
         config = load_config(None, [*common, f"experiment.noisy_odometry.verify_all={str(verify_all).lower()}"])
         noisy_odometry_experiment(open_dataset(room, config.dataset), config, ["retrieval"],
                                   tmp_path / f"exp-{verify_all}", progress=False)
-        assert budgets == [(0.0, 9), (0.0, 9)] if verify_all else budgets == [(7.0, 9), (7.0, 9)], budgets
+        expected = 0.0 if verify_all else 7.0  # no time limit, or the run's own; the count cap stays
+        assert budgets == [(expected, 9)] * 2, (verify_all, budgets)
     assert "every candidate verified" in (tmp_path / "exp-True" / "noisy_odometry.md").read_text()
     assert "every candidate verified" not in (tmp_path / "exp-False" / "noisy_odometry.md").read_text()
 
