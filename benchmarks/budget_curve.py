@@ -4,13 +4,18 @@ once, then each mode's own order replayed under budgets of 1, 2, 4, ... times th
 Per dataset (default config plus --set overrides): the pipeline's own stages as `slam-app
 compare` runs them (one tracking, one description, one verifier shared by the modes); each mode's
 candidates detected and put in its verification order (`slam.pipeline.select_for_verification`,
-`verify.order`); then the union of all modes' candidates verified with no budget. A pair's outcome
-does not depend on when it is verified, so the budget can be replayed afterwards: a mode's order
-is walked, each pair charged what it cost (its features once per keyframe, as
-`Verifier.cost` charges them), until the budget is spent, and the verified edges are optimised
-as the pipeline does (`slam.backend.pose_graph.optimise_keyframes`). The default budget (x1)
+`verify.order`); then the union of all modes' candidates verified with no budget, each from its
+own features. A pair's outcome does not depend on when it is verified, so the budget can be
+replayed afterwards: each mode's order goes through `Verifier.verify_queue` on one thread, which
+answers from the caches and charges each pair what it cost (its features once per keyframe,
+as `Verifier.cost` charges them), until the budget is spent. The exception are hierarchical
+pairs verified from a link prior (`verify.link_prior`): their outcome depends on which pairs of
+the link verified before them, so they are verified when the replay first reaches them (and
+charged what that took). The verified edges are optimised as the pipeline does
+(`slam.backend.pose_graph.optimise_keyframes`). The default budget (x1)
 replays what `slam-app compare` would verify on the same machine at the same load; "all" is every
-candidate. Printed per mode and budget: candidates tried, edges verified and kept, kept edges
+candidate. Printed per mode and budget: candidates tried, edges verified (and of those from a
+link prior) and kept, kept edges
 more than 10 cm / 5 deg off the ground truth, true kept edges at 90-180 deg, keyframes touched by
 a kept edge, and the ATE RMSE.
 
@@ -32,20 +37,13 @@ from _common import commit, format_table, machine_line, optimised_ate, shared_st
 MODES = ("retrieval", "bow", "hierarchical")
 
 
-def replay(order: list[tuple[int, int]], budget_s: float, verifier) -> list[tuple[int, int]]:
-    """The prefix of ``order`` the pipeline would try within ``budget_s`` (0: all): candidate k
-    is started while ``verifier.cost`` of the k before it is below the budget, as
-    Verifier.verify_queue decides (the cost only grows along the order: a bisection)."""
-    if not budget_s:
-        return list(order)
-    lo, hi = 0, len(order)  # the longest prefix whose cost is below the budget has lo pairs
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if verifier.cost(order[:mid]) < budget_s:
-            lo = mid
-        else:
-            hi = mid - 1
-    return list(order[:lo + 1])
+def replay(queue: list, budget_s: float, verifier) -> list:
+    """What the pipeline would try of ``queue`` within ``budget_s`` (0: all), as
+    (candidate, result): ``Verifier.verify_queue`` itself on one thread, every pair's outcome and
+    seconds taken from the verifier's caches (the union verified first), and the pairs verified
+    from a link prior (whose outcome depends on which of the link's pairs verified before them)
+    verified when first reached and charged what they cost then."""
+    return verifier.verify_queue(queue, budget_s, workers=1)
 
 
 def main() -> None:
@@ -62,7 +60,8 @@ def main() -> None:
 
     from slam.compare import _loop_ground_truth
     from slam.frontend.loops import detect_loops
-    from slam.pipeline import false_edges, odometry_edges, relative_pose_errors, select_for_verification, verification_budget
+    from slam.pipeline import (false_edges, odometry_edges, relative_pose_errors, select_for_verification,
+                               verification_budget)
     from slam.types import LoopCandidate, LoopEdge, Trajectory
 
     print(machine_line(), f"commit {commit()}", flush=True)
@@ -85,43 +84,46 @@ def main() -> None:
                     chosen = select_for_verification(detection.candidates,
                                                      vcfg.max_candidates or len(detection.candidates),
                                                      vcfg.suppression_radius, vcfg.order)
-                    orders[mode] = [(c.i, c.j) for c in chosen]
+                    orders[mode] = chosen
                     for c in chosen:
                         union.setdefault((c.i, c.j), LoopCandidate(c.i, c.j, c.score))
                 start = time.perf_counter()
-                results = {(c.i, c.j): r for c, r in verifier.verify_queue(list(union.values()), 0.0,
-                                                                          config.verify.workers)}
+                # every pair from its own features first (no link priors), once for all modes
+                verifier.verify_queue(list(union.values()), 0.0, config.verify.workers, link_prior=False)
                 print(f"# {name}: {len(tracking.keyframes)} keyframes, tracking {timings['tracking']:.1f} s, "
                       f"{len(union)} candidates verified in {time.perf_counter() - start:.1f} s "
                       f"({verifier.cost(list(union)):.1f} s charged)", flush=True)
+                budget0 = verification_budget(config.verify, timings["tracking"])
+                tried = {(mode, multiple): replay(orders[mode], budget0 * multiple, verifier)
+                         for mode in MODES for multiple in multiples}
             odometry = odometry_edges(tracking, config.pose_graph)
             gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], dataset.frame_poses[dataset.has_ground_truth])
             loop_gt = _loop_ground_truth(dataset, tracking, config)
             if loop_gt is None:
                 raise SystemExit(f"{spec}: no ground truth to judge the loops by")
-            errors = relative_pose_errors({p: r.T_ij for p, r in results.items() if isinstance(r, LoopEdge)},
-                                          tracking.keyframes, dataset)
-            wrong = false_edges(errors, config)
-            default_budget = verification_budget(config.verify, timings["tracking"])
             for mode in MODES:
                 for multiple in multiples:
-                    budget = default_budget * multiple
-                    tried = replay(orders[mode], budget, verifier)
-                    edges = [results[p] for p in tried if isinstance(results[p], LoopEdge)]
+                    budget = budget0 * multiple
+                    edges = [r for _, r in tried[(mode, multiple)] if isinstance(r, LoopEdge)]
+                    errors = relative_pose_errors({(e.i, e.j): e.T_ij for e in edges}, tracking.keyframes, dataset)
+                    wrong = false_edges(errors, config)
                     ate, result = optimised_ate(tracking, odometry, edges, config.pose_graph, gt)
                     kept = set(result.kept_loops)
                     true_kept = [p for p in kept if p in errors and p not in wrong]
+                    from_prior = sum(1 for e in edges if "prior" in e.stats)
                     wide = sum(1 for i, j in true_kept if loop_gt.knows(i) and loop_gt.knows(j)
                                and loop_gt.angle(i, j) >= 90.0)
                     rows.append([name, mode, "all" if not multiple else f"x{multiple:g}",
-                                 "-" if not multiple else f"{budget:.1f}", f"{len(tried)} / {len(orders[mode])}",
-                                 len(edges), len(kept), len(kept & wrong), wide,
+                                 "-" if not multiple else f"{budget:.1f}",
+                                 f"{len(tried[(mode, multiple)])} / {len(orders[mode])}",
+                                 len(edges), from_prior, len(kept), len(kept & wrong), wide,
                                  len({k for p in kept for k in p}), f"{ate:.4f}"])
                 print(format_table(["dataset", "mode", "budget", "budget (s)", "tried / candidates", "verified",
-                                    "kept", "false kept", "true kept 90-180 deg", "keyframes touched",
+                                    "from link prior", "kept", "false kept", "true kept 90-180 deg", "keyframes touched",
                                     "ATE RMSE (m)"], [r for r in rows if r[0] == name and r[1] == mode]), flush=True)
     print()
-    print(format_table(["dataset", "mode", "budget", "budget (s)", "tried / candidates", "verified", "kept",
+    print(format_table(["dataset", "mode", "budget", "budget (s)", "tried / candidates", "verified",
+                        "from link prior", "kept",
                         "false kept", "true kept 90-180 deg", "keyframes touched", "ATE RMSE (m)"], rows))
 
 

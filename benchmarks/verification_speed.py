@@ -69,11 +69,13 @@ def main() -> None:
         chosen = select_for_verification(detection.candidates, len(detection.candidates), 0, config.verify.order)
         verifier = new_verifier(tracking.keyframes, config, descriptors)
         start = time.perf_counter()
-        results = [r for _, r in verifier.verify_queue(chosen, 0.0, config.verify.workers)]
+        tried = verifier.verify_queue(chosen, 0.0, config.verify.workers)
+        results = [r for _, r in tried]
         wall = time.perf_counter() - start
         n = max(len(chosen), 1)
-        own = verifier.cost([(c.i, c.j) for c in chosen])
-        touched = sorted({k for c in chosen for k in (c.i, c.j)})
+        own = verifier.cost_of(tried)
+        # the keyframes whose features some pair used (a link prior's pairs use none)
+        touched = sorted({k for c, r in tried if "prior" not in r.stats for k in (c.i, c.j)})
         start = time.perf_counter()
         for k in touched:  # what the description stage spent on these keyframes' RootSIFT
             extract(tracking.keyframes[k].rgb, kind="rootsift", max_features=config.descriptors.max_features)

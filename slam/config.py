@@ -613,6 +613,15 @@ class VerifyConfig(_Closed):
                     "the best pair of every hierarchical sequence-graph link first, then the rest by score "
                     "(other modes have no links: score order)",
     )
+    link_prior: bool = Field(
+        True,
+        description="hierarchical mode: once a pair of a sequence-graph link is verified, the link's other "
+                    "pairs start the dense ICP from its pose carried along the tracked poses (no features, "
+                    "no PnP; every geometric gate still applies). A link is one place seen twice, so one "
+                    "verified pair gives the others their pose: on the rendered office walk this verified "
+                    "2.3x as many pairs at a third of the cost per pair (benchmarks/README.md). false: every "
+                    "pair from its own features",
+    )
     feature: Literal["asift", "rootsift", "sift"] = Field(
         "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"
     )

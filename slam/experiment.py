@@ -109,7 +109,11 @@ def noisy_odometry_experiment(dataset: RGBDDataset, config: SlamConfig, modes: l
         if len(keyframes) < 3:
             raise SlamError(f"only {len(keyframes)} keyframes on the ground-truth poses: too few for the experiment")
         gt = np.array([kf.pose for kf in keyframes])
-        edges = _loops_per_mode(keyframes, modes, loop_config, out_dir / "cache", progress)
+        # These keyframes' poses are the ground truth: a link prior carried along them would
+        # hand the loops the truth, so here every pair is verified from its own features.
+        gt_loop_config = loop_config.model_copy(
+            update={"verify": loop_config.verify.model_copy(update={"link_prior": False})})
+        edges = _loops_per_mode(keyframes, modes, gt_loop_config, out_dir / "cache", progress)
         if noise.information == "noise":
             info = [noise_information(noise)] * (len(keyframes) - 1)
         else:

@@ -276,7 +276,8 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     for candidate, result in tried:
         if isinstance(result, LoopEdge):
             edges.append(result)
-            report["rows"].append((candidate, "verified", ""))
+            prior = result.stats.get("prior")
+            report["rows"].append((candidate, "verified", "" if prior is None else f"from link prior {prior[0]}-{prior[1]}"))
         else:
             gate = result.reason.split(":")[0]
             rejections[gate] = rejections.get(gate, 0) + 1
@@ -290,7 +291,7 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     report["verified"] = len(edges)
     report["tried"] = len(chosen)
     report["rejections"] = rejections
-    timings["verification"] = verifier.cost([(c.i, c.j) for c in chosen])
+    timings["verification"] = verifier.cost_of(tried)
     report["verification_wall_s"] = wall
     log.info("loops (%s): %d candidates, %d verified of %d tried (rejections %s); detection %.1f s, "
              "verification %.1f s (%.1f s wall on %d thread(s))", config.loops.mode, len(detection.candidates),

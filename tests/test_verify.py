@@ -374,3 +374,101 @@ def test_fallback_features_computed_ahead_are_used_and_charged(keyframes, monkey
     stored = fallback_extractor(config)(keyframes[2].rgb)[1]
     assert stored.dtype == np.uint8  # whole-number SIFT values kept in a quarter of the memory
     assert all(verifier.feature_seconds[k] > 0 for k in (0, 1, 2))
+
+
+@pytest.fixture(scope="module")
+def two_places():
+    """Keyframes 0, 1 (5 frames apart) and their revisit 2, 3 (~20 s later, 5 frames apart), the
+    revisit's tracked poses off the truth by one drift (6 cm, 3 degrees), as odometry leaves a
+    second pass: the link prior must carry a verified edge across it."""
+    scene = build_scene("room", 0)
+    poses = scene.trajectory().poses
+    intrinsics = camera_intrinsics(320, 240)
+    renderer = Renderer(scene, intrinsics)
+    a = 100
+    distance = np.linalg.norm(poses[:, :3, 3] - poses[a, :3, 3], axis=1)
+    b = next(k for k in range(a + 300, len(poses)) if distance[k] < 0.5)
+    drift = np.eye(4)
+    drift[:3, :3] = Rotation.from_euler("z", 3, degrees=True).as_matrix()
+    drift[:3, 3] = [0.06, -0.02, 0.01]
+    result, truth = [], []
+    for kid, frame in enumerate([a, a + 5, b, b + 5]):
+        rgb, _, depth = renderer.render(poses[frame], np.random.default_rng(kid))
+        tracked = poses[frame] if kid < 2 else drift @ poses[frame]
+        result.append(Keyframe(kid, frame, float(kid), tracked, rgb, depth, intrinsics))
+        truth.append(poses[frame])
+    return result, truth
+
+
+def _off(T, truth_i, truth_j):
+    error = np.linalg.inv(np.linalg.inv(truth_i) @ truth_j) @ T
+    return float(np.linalg.norm(error[:3, 3])), rotation_angle_deg(error[:3, :3])
+
+
+def test_link_prior_verifies_the_links_other_pairs_without_features(two_places, monkeypatch):
+    """The first pair of a link is verified from its features; the link's next pair starts from
+    that edge carried along the tracked poses: no features extracted, the pose right to 2 cm /
+    1 deg (the drift of the revisit cancels within it), charged its ICP alone. A pair of no
+    link, and the same pair with link_prior off, use their features."""
+    import slam.frontend.verify as verify_module
+
+    keyframes, truth = two_places
+    link = {"sequences": (0, 1)}
+    queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link)]
+    verifier = Verifier(keyframes, VerifyConfig())
+    calls = _count_extractions(monkeypatch, verify_module)
+    (_, first), (_, second) = verifier.verify_queue(queue, workers=1)
+    assert isinstance(first, LoopEdge) and "prior" not in first.stats
+    assert isinstance(second, LoopEdge), second
+    assert second.stats["prior"] == [0, 2] and "matches" not in second.stats
+    metres, degrees = _off(second.T_ij, truth[1], truth[3])
+    assert metres < 0.02 and degrees < 1.0
+    assert sorted(calls) == ["rootsift", "rootsift"]  # keyframes 0 and 2 only
+    assert set(verifier.pair_seconds) == {(0, 2), (1, 3, 0, 2)}
+    assert verifier.cost_of([(queue[1], second)]) == pytest.approx(verifier.pair_seconds[(1, 3, 0, 2)])
+    assert verifier.cost_of(list(zip(queue, [first, second]))) == pytest.approx(
+        verifier.pair_seconds[(0, 2)] + verifier.pair_seconds[(1, 3, 0, 2)]
+        + verifier.feature_seconds[0] + verifier.feature_seconds[2])
+
+    off = Verifier(keyframes, VerifyConfig(link_prior=False)).verify_queue(queue, workers=1)
+    assert all("prior" not in r.stats for _, r in off)
+    unlinked = [LoopCandidate(0, 2, 0.9), LoopCandidate(1, 3, 0.8)]
+    assert all("prior" not in r.stats for _, r in Verifier(keyframes, VerifyConfig()).verify_queue(unlinked))
+
+
+def test_a_wrong_link_prior_gives_no_edge(two_places):
+    """A prior 25 cm off the truth (a false edge of the same link) is refused by the geometric
+    gates, not turned into a second false edge."""
+    keyframes, truth = two_places
+    bad = np.linalg.inv(truth[0]) @ truth[2]
+    bad[:3, 3] += [0.25, 0.0, 0.0]
+    result = Verifier(keyframes, VerifyConfig()).verify(LoopCandidate(1, 3, 0.8, {"sequences": (0, 1)}),
+                                                        LoopEdge(0, 2, bad, np.eye(6), 0.9, {}))
+    assert isinstance(result, Rejection), result
+    assert result.stats["prior"] == [0, 2]
+
+
+def test_link_priors_are_the_same_on_two_threads(two_places):
+    """A candidate waits for its link's earlier ones, so its prior, and so its outcome, is the
+    same on two threads as on one; other candidates fill the second thread meanwhile."""
+    import open3d as o3d
+
+    keyframes, _ = two_places
+    link, other = {"sequences": (0, 1)}, {"sequences": (2, 3)}
+    queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link), LoopCandidate(0, 1, 0.7, other),
+             LoopCandidate(1, 2, 0.6, link), LoopCandidate(2, 3, 0.5, other), LoopCandidate(0, 3, 0.4, link)]
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        serial = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
+        parallel = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=2)
+    finally:
+        o3d.utility.set_max_threads(threads)
+    assert [c for c, _ in parallel] == queue
+    priors = [r.stats.get("prior") for _, r in serial]
+    assert priors == [r.stats.get("prior") for _, r in parallel]
+    assert priors[0] is None and priors[2] is None and priors[1] == [0, 2]
+    for (_, a), (_, b) in zip(serial, parallel):
+        assert type(a) is type(b)
+        if isinstance(a, LoopEdge):
+            np.testing.assert_allclose(a.T_ij, b.T_ij, rtol=0, atol=5e-4)

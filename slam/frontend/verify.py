@@ -33,6 +33,15 @@ pipeline — ASIFT for every keyframe, FLANN both ways, coloured then point-to-p
 voxel clouds — took 1.3 s a candidate, 85 % of it in the two point-cloud ICPs (0.64 + 0.55 s:
 a k-d tree and colour gradients rebuilt for every call, ~30 iterations at 20k points).
 
+Link priors (``link_prior``, the hierarchical mode): a sequence-graph link says two sequences
+of keyframes are one place seen twice. Once one pair of a link is verified as above, the link's
+other pairs skip steps 1-4: the dense ICP (5) starts from that edge carried to the pair along the
+tracked poses (:func:`carried_pose`: a few keyframes of odometry at each end, so the drift
+between the two visits cancels), and every gate of 6-8 applies as after PnP; a wrong prior is
+refused by them (a prior 25 cm off fails the free-space test). Such a pair costs its ICPs alone
+(measured on the rendered office walk: 34 ms against 91 ms a pair from features, features
+not counted), so the same budget reaches far more of a link's pairs.
+
 The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
 :class:`Rejection` naming the gate that failed; rejections are counted, never silent.
 """
@@ -111,22 +120,35 @@ class Verifier:
     background: Any = None  # a KeyframeFeatures whose fallback_results() are taken at the first verify_queue
     _precomputed: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict, repr=False)
 
-    def verify(self, candidate: LoopCandidate) -> Union[LoopEdge, Rejection]:
-        """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection."""
+    def verify(self, candidate: LoopCandidate, prior: Optional[LoopEdge] = None) -> Union[LoopEdge, Rejection]:
+        """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection.
+
+        With ``prior`` (a verified edge between the same two places: the candidate's
+        sequence-graph link) the appearance stages are skipped: the dense ICP starts from the
+        prior's pose carried to (i, j) along the tracked keyframe poses (:func:`carried_pose`),
+        and every geometric gate applies as after PnP. The outcome is cached per (pair, prior)
+        and its stats name the prior; no features are computed or charged."""
         i, j = candidate.i, candidate.j
-        result = self._results.get((i, j))
+        key = pair_key(i, j, prior)
+        result = self._results.get(key)
         if result is None:
-            self.features(self.keyframes[i])
-            self.features(self.keyframes[j])
+            if prior is None:
+                self.features(self.keyframes[i])
+                self.features(self.keyframes[j])
             in_features = getattr(self._thread, "feature_s", 0.0)
             start = time.perf_counter()
-            result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
+            if prior is None:
+                result = self._verify(self.keyframes[i], self.keyframes[j], candidate.score)
+            else:
+                result = self._register(self.keyframes[i], self.keyframes[j],
+                                        carried_pose(prior, self.keyframes, i, j), {"prior": [prior.i, prior.j]},
+                                        candidate.score)
             # fallback features computed (or waited for) inside are charged to their keyframes
             elapsed = time.perf_counter() - start - (getattr(self._thread, "feature_s", 0.0) - in_features)
             seconds = elapsed / self._sharing
             with self._lock:
-                self.pair_seconds[(i, j)] = seconds
-                self._results[(i, j)] = result
+                self.pair_seconds[key] = seconds
+                self._results[key] = result
         elif isinstance(result, LoopEdge):
             result = dataclasses.replace(result, score=candidate.score)
         if isinstance(result, Rejection):
@@ -136,54 +158,85 @@ class Verifier:
         return result
 
     def verify_queue(self, queue: Sequence[LoopCandidate], budget_s: float = 0.0, workers: int = 1,
-                     on_done: Optional[Callable[[], None]] = None
+                     on_done: Optional[Callable[[], None]] = None, link_prior: Optional[bool] = None
                      ) -> list[tuple[LoopCandidate, Union[LoopEdge, Rejection]]]:
         """Verify ``queue`` in its order on ``workers`` threads until :meth:`cost` of the pairs
         done reaches ``budget_s`` (0: no limit); the ones under way then are finished. Returns
         (candidate, result) for every candidate tried, in queue order, so that the same
-        candidates give the same list on any number of workers. ``on_done`` is called after each."""
+        candidates give the same list on any number of workers. ``on_done`` is called after each.
+
+        ``link_prior`` (default ``config.link_prior``): a candidate that names its sequence-graph
+        link (``why["sequences"]``, the hierarchical mode) is verified from the pose of an edge
+        already verified in the same link (see :meth:`verify`; of those earlier in the queue,
+        the nearest in keyframe index), else from its features. A candidate starts only once
+        every earlier one of its link is done, so its prior is the same on any number of workers."""
         self.take_background()
+        use_prior = self.config.link_prior if link_prior is None else link_prior
         tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
-        done: list[tuple[int, int]] = []
+        done: list[tuple] = []
+        verified: dict = {}  # link -> [(queue position, edge)]
 
         def finish(k: int, candidate: LoopCandidate, result) -> None:
             tried[k] = (candidate, result)
-            done.append((candidate.i, candidate.j))
+            done.append(result_key(candidate, result))
+            link = link_of(candidate) if use_prior else None
+            if link is not None and isinstance(result, LoopEdge):
+                verified.setdefault(link, []).append((k, result))
             if on_done is not None:
                 on_done()
 
         def spent() -> bool:
             return bool(budget_s) and self.cost(done) >= budget_s
 
+        def prior(k: int, candidate: LoopCandidate) -> Optional[LoopEdge]:
+            link = link_of(candidate) if use_prior else None
+            return nearest_edge(candidate, [e for at, e in verified.get(link, ()) if at < k]) if link else None
+
         if workers <= 1:
             for k, candidate in enumerate(queue):
                 if spent():
                     break
-                finish(k, candidate, self.verify(candidate))
+                finish(k, candidate, self.verify(candidate, prior(k, candidate)))
         else:
-            upcoming = iter(enumerate(queue))
             self._sharing = workers
             try:
-                self._verify_on_threads(upcoming, workers, spent, finish)
+                self._verify_on_threads(list(queue), workers, spent, finish, prior, use_prior)
             finally:
                 self._sharing = 1
         return [tried[k] for k in sorted(tried)]
 
-    def _verify_on_threads(self, upcoming: Iterator, workers: int, spent: Callable[[], bool],
-                           finish: Callable) -> None:
+    def _verify_on_threads(self, queue: list[LoopCandidate], workers: int, spent: Callable[[], bool],
+                           finish: Callable, prior: Callable, use_prior: bool, lookahead: int = 32) -> None:
+        """The queue on ``workers`` threads. With link priors a candidate waits until every
+        earlier candidate of its link is done; meanwhile the next ones (up to ``lookahead``
+        places ahead) whose links are free start instead."""
+        links = [link_of(c) if use_prior else None for c in queue]
+        unfinished: dict = {}  # link -> queue positions not yet done
+        for k, link in enumerate(links):
+            if link is not None:
+                unfinished.setdefault(link, []).append(k)
+        started: set[int] = set()
+        first = 0  # every position before this one has started
         with one_library_thread_each(), ThreadPoolExecutor(workers, thread_name_prefix="verify") as pool:
             running: dict = {}
             while True:
                 while len(running) < workers and not spent():
-                    nxt = next(upcoming, None)
-                    if nxt is None:
+                    while first < len(queue) and first in started:
+                        first += 1
+                    ready = next((k for k in range(first, min(first + lookahead, len(queue)))
+                                  if k not in started and (links[k] is None or unfinished[links[k]][0] == k)), None)
+                    if ready is None:
                         break
-                    running[pool.submit(self.verify, nxt[1])] = nxt
+                    started.add(ready)
+                    candidate = queue[ready]
+                    running[pool.submit(self.verify, candidate, prior(ready, candidate))] = (ready, candidate)
                 if not running:
                     return
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in finished:
+                for future in sorted(finished, key=lambda f: running[f][0]):
                     k, candidate = running.pop(future)
+                    if links[k] is not None:
+                        unfinished[links[k]].remove(k)
                     finish(k, candidate, future.result())
 
     def take_background(self) -> None:
@@ -197,14 +250,19 @@ class Verifier:
                 log.info("fallback (%s) features of %d of %d keyframes computed ahead, from idle CPU",
                          self.config.fallback, len(done), len(self.keyframes))
 
-    def cost(self, pairs: list[tuple[int, int]]) -> float:
+    def cost(self, pairs: list[tuple]) -> float:
         """Seconds verifying ``pairs`` took, counting each keyframe's features once, as if no
         earlier caller had filled the caches (a fair time per loop mode). Work done while
         ``workers`` threads verified at once is charged its thread's time / workers: its share
-        of the wall clock."""
-        touched = {k for pair in pairs for k in pair}
+        of the wall clock. A pair is (i, j), or (i, j, prior i, prior j) where it was verified
+        from a link prior (:func:`result_key`), which uses no features."""
+        touched = {k for pair in pairs if len(pair) == 2 for k in pair}
         return (sum(self.pair_seconds.get(tuple(p), 0.0) for p in pairs)
                 + sum(self.feature_seconds.get(k, 0.0) for k in touched))
+
+    def cost_of(self, tried: Sequence[tuple[LoopCandidate, Union[LoopEdge, Rejection]]]) -> float:
+        """:meth:`cost` of what :meth:`verify_queue` returned."""
+        return self.cost([result_key(c, r) for c, r in tried])
 
     def release(self) -> None:
         """Drop the per-keyframe features and images (the ASIFT ones are ~1.5 MB a keyframe) and
@@ -301,7 +359,14 @@ class Verifier:
         if isinstance(found, Rejection):
             return found
         T_ij_pnp, stats = found
+        return self._register(kf_i, kf_j, T_ij_pnp, stats, score)
 
+    def _register(self, kf_i: Keyframe, kf_j: Keyframe, T_ij_pnp: np.ndarray, stats: dict,
+                  score: float) -> Union[LoopEdge, Rejection]:
+        """Steps 5-8 from an initial pose T_ij (the PnP one, or a link prior's: ``stats["prior"]``):
+        dense ICP, the gates, the edge."""
+        cfg = self.config
+        start = "link prior's" if "prior" in stats else "pnp"
         source, target = self._image(kf_j), self._image(kf_i)
         if source.valid < 100 or target.valid < 100:
             return Rejection(kf_i.id, kf_j.id, "icp: too little depth", stats)
@@ -313,7 +378,7 @@ class Verifier:
             wide = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=False, widen=4.0)
             icp = None if wide is None else self._dense_icp(source, target, kf_j, wide[0], hybrid=True)
             if icp is None:
-                return Rejection(kf_i.id, kf_j.id, "icp: no correspondences near the pnp pose", stats)
+                return Rejection(kf_i.id, kf_j.id, f"icp: no correspondences near the {start} pose", stats)
             stats["icp_fallback"] = True
         T_ij, fitness, rmse = icp
         correction = np.linalg.inv(T_ij_pnp) @ T_ij
@@ -324,7 +389,7 @@ class Verifier:
         if rmse > cfg.max_rmse:
             return Rejection(kf_i.id, kf_j.id, f"rmse: {rmse:.3f} > {cfg.max_rmse}", stats)
         if stats["icp_shift_m"] > cfg.max_icp_shift or stats["icp_turn_deg"] > cfg.max_icp_turn:
-            return Rejection(kf_i.id, kf_j.id, "icp moved the pnp pose: "
+            return Rejection(kf_i.id, kf_j.id, f"icp moved the {start} pose: "
                              f"{stats['icp_shift_m']:.3f} m, {stats['icp_turn_deg']:.1f} deg", stats)
         # Depth alone from the hybrid result: the edge then measures the depth geometry, as the
         # odometry does, and colour misaligned with depth (unregistered cameras, depth stamped
@@ -409,6 +474,36 @@ class Verifier:
             cached = _Images(rgbd, int(np.count_nonzero(depth > 0)))
             self._images[keyframe.id] = cached
         return cached
+
+
+def link_of(candidate: LoopCandidate) -> Optional[tuple]:
+    """The sequence-graph link a hierarchical candidate came from (``why["sequences"]``), else None."""
+    link = (candidate.why or {}).get("sequences")
+    return None if link is None else tuple(link)
+
+
+def pair_key(i: int, j: int, prior: Optional[LoopEdge]) -> tuple:
+    """The key a pair's outcome and seconds are kept under: (i, j), or (i, j, prior i, prior j)."""
+    return (i, j) if prior is None else (i, j, prior.i, prior.j)
+
+
+def result_key(candidate: LoopCandidate, result: Union[LoopEdge, Rejection]) -> tuple:
+    """:func:`pair_key` of a verified candidate, from its result's stats."""
+    prior = (result.stats or {}).get("prior")
+    return (candidate.i, candidate.j) if prior is None else (candidate.i, candidate.j, *prior)
+
+
+def nearest_edge(candidate: LoopCandidate, edges: Sequence[LoopEdge]) -> Optional[LoopEdge]:
+    """Of ``edges``, the one nearest the candidate in keyframe index (|di| + |dj|; the first of equals)."""
+    return min(edges, key=lambda e: abs(e.i - candidate.i) + abs(e.j - candidate.j), default=None)
+
+
+def carried_pose(prior: LoopEdge, keyframes: Sequence[Keyframe], i: int, j: int) -> np.ndarray:
+    """T_ij of keyframes i, j from a verified edge between two others of the same two places:
+    ``inv(P_i) P_a T_ab inv(P_b) P_j`` with the tracked poses P, i.e. the edge carried along the
+    odometry from a to i and from b to j (a few keyframes within one sequence each)."""
+    pose = [keyframes[k].pose for k in (i, prior.i, prior.j, j)]  # keyframe ids are list positions
+    return np.linalg.inv(pose[0]) @ pose[1] @ prior.T_ij @ np.linalg.inv(pose[2]) @ pose[3]
 
 
 def fallback_features(rgb: np.ndarray, config: VerifyConfig) -> tuple[np.ndarray, np.ndarray]:
