@@ -210,7 +210,7 @@ def shared_stages(spec: str, out: Path, width: int, height: int, overrides: list
         tracking = track(dataset, config, False, timings, features)
         descriptors = describe(tracking.keyframes, config, out / "cache" / (name or spec).replace(":", "_"), False,
                                timings, features)
-        verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+        verifier = new_verifier(tracking.keyframes, config, descriptors, features, tracking)
         yield SimpleNamespace(config=config, dataset=dataset, tracking=tracking, descriptors=descriptors,
                               verifier=verifier, timings=timings)
     finally:

@@ -109,7 +109,7 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         descriptors = None
         if features is not None:
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared, features)
-        verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+        verifier = new_verifier(tracking.keyframes, config, descriptors, features, tracking)
         gt = _loop_ground_truth(dataset, tracking, config)
 
         rows: dict[str, dict] = {}

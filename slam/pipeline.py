@@ -119,7 +119,7 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         descriptors = None
         if config.loops.mode != "none":
             descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings, features)
-        verifier = new_verifier(tracking.keyframes, config, descriptors, features)
+        verifier = new_verifier(tracking.keyframes, config, descriptors, features, tracking)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings,
                                      last_mode=True)
         result.files = {**files, **result.files}
@@ -226,13 +226,21 @@ def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: boo
     return descriptors
 
 
-def new_verifier(keyframes: list, config: SlamConfig, descriptors=None, features=None):
+def new_verifier(keyframes: list, config: SlamConfig, descriptors=None, features=None, tracking=None):
     """The verifier of ``keyframes``, reusing the description stage's local features (when
     ``descriptors`` is given) and the fallback features ``features`` (from
-    :func:`keyframe_features`) computed ahead: one per run, shared by every mode of a comparison."""
+    :func:`keyframe_features`) computed ahead: one per run, shared by every mode of a comparison.
+    With ``tracking`` (whose keyframes these are), an edge serves as a link prior only if it
+    agrees with the odometry (:func:`slam.backend.acceptance.odometry_test`): an edge the loop
+    acceptance would refuse does not seed its link's other pairs."""
     from slam.frontend.verify import Verifier, local_features_of
 
-    return Verifier(keyframes, config.verify, local_features_of(descriptors), background=features)
+    prior_ok = None
+    if tracking is not None:
+        from slam.backend.acceptance import odometry_test
+
+        prior_ok = odometry_test(odometry_edges(tracking, config.pose_graph), config.pose_graph)
+    return Verifier(keyframes, config.verify, local_features_of(descriptors), background=features, prior_ok=prior_ok)
 
 
 def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progress: bool,
@@ -456,7 +464,7 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
     for candidate, fate, reason in report["rows"]:
         pair = (candidate.i, candidate.j)
         if fate == "verified" and pair in inconsistent:
-            fate, reason = "inconsistent", inconsistent[pair]
+            fate, reason = "inconsistent", f"{inconsistent[pair]}; {reason}".rstrip("; ")
         elif fate == "verified":
             fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
         if candidate.why.get("mode") == "injected":

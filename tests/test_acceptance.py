@@ -17,6 +17,7 @@ from slam.backend.acceptance import (
     inverse,
     information_of,
     log_se3_approx,
+    odometry_test,
     step_covariance,
 )
 from slam.backend.pose_graph import OdometryEdge, optimise_keyframes
@@ -168,6 +169,22 @@ def test_a_loop_3cm_and_1_5deg_off_accurate_odometry_is_refused():
     assert result.accepted == [0]
     assert "inconsistent with odometry" in result.reasons[1]
     assert result.odometry_d2[1] > result.threshold > result.odometry_d2[0]
+
+
+def test_one_loop_odometry_test_is_the_acceptances_first_test():
+    """odometry_test (which edges may seed a link prior) says of each loop what accept_loops'
+    odometry test says of it, and lets everything through with loop_consistency none."""
+    config = PoseGraphConfig(loop_consistency="odometry", odometry_sigma_m=0.001, odometry_sigma_per_m=0.01,
+                             odometry_sigma_deg=0.05, odometry_sigma_per_deg=0.005)
+    truth = straight_walk(20)
+    odometry = odometry_of(truth, config)
+    loops = [loop(truth, 2, 14, 0.004, 0.2), loop(truth, 3, 15, 0.03, 1.5), loop(truth, 0, 19, 1.0, 40.0)]
+    chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry])
+    accepted = accept_loops(loops, chain, [covariance_of(l.information) for l in loops], config).accepted
+    consistent = odometry_test(odometry, config)
+    assert [consistent(l) for l in loops] == [k in accepted for k in range(len(loops))] == [True, False, False]
+    anything = odometry_test(odometry, config.model_copy(update={"loop_consistency": "none"}))
+    assert all(anything(l) for l in loops)
 
 
 def test_pcm_keeps_the_largest_set_of_loops_that_agree():

@@ -238,6 +238,25 @@ def test_noisy_odometry_verifies_every_candidate_unless_told_to_use_the_budget(r
     assert "every candidate verified" not in (tmp_path / "exp-False" / "noisy_odometry.md").read_text()
 
 
+def test_noisy_odometry_gives_no_link_prior_the_ground_truth(room, tmp_path, monkeypatch):
+    """On the ground-truth keyframes a link prior would be carried along the true poses, so there
+    every pair is verified from its features (verify.link_prior off); on the tracked keyframes
+    the pipeline's own setting stands."""
+    import slam.experiment as experiment
+
+    priors = []
+
+    def loops_per_mode(keyframes, modes, config, cache_dir, progress):
+        priors.append(config.verify.link_prior)
+        return {mode: [] for mode in modes}
+
+    monkeypatch.setattr(experiment, "_loops_per_mode", loops_per_mode)
+    config = load_config(None, [*FAST, "experiment.noisy_odometry.seeds=1"])
+    noisy_odometry_experiment(open_dataset(room, config.dataset), config, ["hierarchical"], tmp_path / "exp",
+                              progress=False)
+    assert priors == [False, True]
+
+
 def test_noisy_odometry_needs_ground_truth(room, tmp_path):
     import shutil
 
@@ -345,7 +364,7 @@ def _timed_verifier(seconds: dict):
     from slam.types import Rejection
 
     class Timed(Verifier):
-        def verify(self, candidate):
+        def verify(self, candidate, prior=None):
             with lock:
                 self.asked.append((candidate.i, candidate.j))
             return Rejection(candidate.i, candidate.j, "matches: 0 < 25", {})

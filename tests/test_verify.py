@@ -432,6 +432,10 @@ def test_link_prior_verifies_the_links_other_pairs_without_features(two_places, 
 
     off = Verifier(keyframes, VerifyConfig(link_prior=False)).verify_queue(queue, workers=1)
     assert all("prior" not in r.stats for _, r in off)
+    seen = []
+    refused = Verifier(keyframes, VerifyConfig(), prior_ok=lambda edge: seen.append((edge.i, edge.j)) or False)
+    assert all("prior" not in r.stats for _, r in refused.verify_queue(queue, workers=1))
+    assert seen == [(0, 2), (1, 3)]  # an edge prior_ok refuses seeds no other pair
     unlinked = [LoopCandidate(0, 2, 0.9), LoopCandidate(1, 3, 0.8)]
     assert all("prior" not in r.stats for _, r in Verifier(keyframes, VerifyConfig()).verify_queue(unlinked))
 

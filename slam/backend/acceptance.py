@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -230,6 +230,28 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
     log.info("loop acceptance (%s, chi2 <= %.1f): %d of %d loops consistent", config.loop_consistency,
              threshold, len(survivors), n)
     return result
+
+
+def odometry_test(odometry_edges: Sequence, config: PoseGraphConfig) -> Callable[[Any], bool]:
+    """Test 1 of :func:`accept_loops` for one loop at a time: a callable telling whether a loop
+    (i, j, T_ij, information) agrees with the odometry ``odometry_edges`` (i, j, T_ij,
+    information along the keyframe chain). Always true where config.loop_consistency is "none"
+    or across a tracking break. Used to keep a verified edge from serving as a link prior
+    before the acceptance would refuse it."""
+    if config.loop_consistency == "none":
+        return lambda loop: True
+    chain = OdometryChain([(e.T_ij, covariance_of(e.information)) for e in odometry_edges])
+    threshold = float(chi2.ppf(config.consistency_confidence, 6))
+
+    def consistent(loop) -> bool:
+        if max(loop.i, loop.j) > len(chain.steps):
+            return True
+        T_odo, cov_odo = chain.between(loop.i, loop.j)
+        if np.max(np.diag(cov_odo)) >= UNBOUNDED / 10:
+            return True
+        return mahalanobis2(T_odo, loop.T_ij, cov_odo + covariance_of(loop.information)) <= threshold
+
+    return consistent
 
 
 def _transpose(A: np.ndarray) -> np.ndarray:

@@ -119,6 +119,7 @@ class Verifier:
     _sharing: int = 1  # threads verifying at once, which share the wall clock
     background: Any = None  # a KeyframeFeatures whose fallback_results() are taken at the first verify_queue
     _precomputed: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict, repr=False)
+    prior_ok: Optional[Callable[[LoopEdge], bool]] = None  # which verified edges may serve as link priors (None: all)
 
     def verify(self, candidate: LoopCandidate, prior: Optional[LoopEdge] = None) -> Union[LoopEdge, Rejection]:
         """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection.
@@ -168,8 +169,10 @@ class Verifier:
         ``link_prior`` (default ``config.link_prior``): a candidate that names its sequence-graph
         link (``why["sequences"]``, the hierarchical mode) is verified from the pose of an edge
         already verified in the same link (see :meth:`verify`; of those earlier in the queue,
-        the nearest in keyframe index), else from its features. A candidate starts only once
-        every earlier one of its link is done, so its prior is the same on any number of workers."""
+        the nearest in keyframe index, and only edges ``prior_ok`` passes: the pipeline's agree
+        with the odometry, as the loop acceptance tests them), else from its features. A
+        candidate starts only once every earlier one of its link is done, so its prior is the
+        same on any number of workers."""
         self.take_background()
         use_prior = self.config.link_prior if link_prior is None else link_prior
         tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
@@ -180,7 +183,7 @@ class Verifier:
             tried[k] = (candidate, result)
             done.append(result_key(candidate, result))
             link = link_of(candidate) if use_prior else None
-            if link is not None and isinstance(result, LoopEdge):
+            if link is not None and isinstance(result, LoopEdge) and (self.prior_ok is None or self.prior_ok(result)):
                 verified.setdefault(link, []).append((k, result))
             if on_done is not None:
                 on_done()
