@@ -617,10 +617,11 @@ class VerifyConfig(_Closed):
         True,
         description="hierarchical mode: once a pair of a sequence-graph link is verified, the link's other "
                     "pairs start the dense ICP from its pose carried along the tracked poses (no features, "
-                    "no PnP; every geometric gate still applies). A link is one place seen twice, so one "
-                    "verified pair gives the others their pose: on the rendered office walk this verified "
-                    "2.3x as many pairs at a third of the cost per pair (benchmarks/README.md). false: every "
-                    "pair from its own features",
+                    "no PnP; every geometric gate still applies; an edge seeds its link only if it agrees with "
+                    "the odometry). A link is one place seen twice, so one verified pair gives the others "
+                    "their pose: a pair from a prior costs about a third of one from features, and on the "
+                    "rendered office walks hierarchical verified 1.8-2.5x as many edges in the same budget "
+                    "(benchmarks/README.md, session 18). false: every pair from its own features",
     )
     feature: Literal["asift", "rootsift", "sift"] = Field(
         "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"

@@ -15,17 +15,23 @@ from slam.synth import Renderer, build_scene, camera_intrinsics
 from slam.types import Keyframe, LoopCandidate, LoopEdge, Rejection
 
 
+def _room_revisit():
+    """The room's poses, a 320x240 renderer, frame a = 100 and b, its first revisit >= 300
+    frames later within 0.5 m."""
+    scene = build_scene("room", 0)
+    poses = scene.trajectory().poses
+    intrinsics = camera_intrinsics(320, 240)
+    a = 100
+    distance = np.linalg.norm(poses[:, :3, 3] - poses[a, :3, 3], axis=1)
+    b = next(k for k in range(a + 300, len(poses)) if distance[k] < 0.5)
+    return poses, intrinsics, Renderer(scene, intrinsics), a, b
+
+
 @pytest.fixture(scope="module")
 def keyframes():
     """Keyframe 0 and its revisit 1 (~20 s later, 0.5 m and 16 degrees away); 2 looks the other
     way from keyframe 0's position; 3 is 10 frames after 0."""
-    scene = build_scene("room", 0)
-    poses = scene.trajectory().poses
-    intrinsics = camera_intrinsics(320, 240)
-    renderer = Renderer(scene, intrinsics)
-    a = 100
-    distance = np.linalg.norm(poses[:, :3, 3] - poses[a, :3, 3], axis=1)
-    b = next(k for k in range(a + 300, len(poses)) if distance[k] < 0.5)
+    poses, intrinsics, renderer, a, b = _room_revisit()
     away = poses[a].copy()
     away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # turned 180 degrees about y
     result = []
@@ -381,13 +387,7 @@ def two_places():
     """Keyframes 0, 1 (5 frames apart) and their revisit 2, 3 (~20 s later, 5 frames apart), the
     revisit's tracked poses off the truth by one drift (6 cm, 3 degrees), as odometry leaves a
     second pass: the link prior must carry a verified edge across it."""
-    scene = build_scene("room", 0)
-    poses = scene.trajectory().poses
-    intrinsics = camera_intrinsics(320, 240)
-    renderer = Renderer(scene, intrinsics)
-    a = 100
-    distance = np.linalg.norm(poses[:, :3, 3] - poses[a, :3, 3], axis=1)
-    b = next(k for k in range(a + 300, len(poses)) if distance[k] < 0.5)
+    poses, intrinsics, renderer, a, b = _room_revisit()
     drift = np.eye(4)
     drift[:3, :3] = Rotation.from_euler("z", 3, degrees=True).as_matrix()
     drift[:3, 3] = [0.06, -0.02, 0.01]
