@@ -193,7 +193,9 @@ class Verifier:
 
         def prior(k: int, candidate: LoopCandidate) -> Optional[LoopEdge]:
             link = link_of(candidate) if use_prior else None
-            return nearest_edge(candidate, [e for at, e in verified.get(link, ()) if at < k]) if link else None
+            # in queue order, whatever order threads finished them in: ties go to the earliest
+            return nearest_edge(candidate, [e for at, e in sorted(verified.get(link, ()), key=lambda v: v[0])
+                                            if at < k]) if link else None
 
         if workers <= 1:
             for k, candidate in enumerate(queue):
