@@ -45,6 +45,9 @@ def parse_variant(text: str) -> dict:
 
 def _seed(seed: int) -> None:
     # The RANSAC in the feature guess draws from OpenCV's generator; Open3D and numpy for the rest.
+    # Open3D on one thread, as `slam-app process` runs it (deterministic: true, slam.pipeline.prepare):
+    # until session 19 this benchmark left it on every core, so its frames/s were those of the
+    # non-repeatable two-thread tracker and its ATEs could differ from process's in the last digits.
     import cv2
     import numpy as np
     import open3d as o3d
@@ -52,6 +55,7 @@ def _seed(seed: int) -> None:
     np.random.seed(seed)
     cv2.setRNGSeed(seed)
     o3d.utility.random.seed(seed)
+    o3d.utility.set_max_threads(1)
 
 
 def evaluate_variant(dataset, overrides: dict) -> list[object]:
