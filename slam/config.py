@@ -625,14 +625,14 @@ class VerifyConfig(_Closed):
     )
     link_prior_rmse_ratio: float = Field(
         2.0, gt=0,
-        description="link priors: a pair verified from a prior's carried pose must fit as tightly as the prior "
-                    "(its seed) did: ICP RMSE at most this times the seed's + link_prior_rmse_slack_m, else the pair is verified "
-                    "from its own features. On the demo's frames the derived edges 10-24 cm off had RMSEs of "
-                    "6.1-11.6 mm against 0.7-1.5 mm for their seeds",
+        description="link priors: a pair verified from a prior's carried pose must fit as tightly as the pair "
+                    "verified from features at the root of the prior's chain did: ICP RMSE at most this times "
+                    "that pair's + link_prior_rmse_slack_m, else it is rejected. On the demo's frames the "
+                    "derived edges 10-24 cm off had RMSEs of 6.1-11.6 mm against 0.7-1.5 mm for their seeds",
     )
     link_prior_rmse_slack_m: float = Field(
         0.001, ge=0, description="link priors: what a pair from a prior may fit looser than link_prior_rmse_ratio "
-                                 "times its seed's RMSE (m): the depth noise a tight seed's RMSE leaves out",
+                                 "times its root's RMSE (m): the depth noise a tight root's RMSE leaves out",
     )
     feature: Literal["asift", "rootsift", "sift"] = Field(
         "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"

@@ -284,10 +284,8 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     for candidate, result in tried:
         if isinstance(result, LoopEdge):
             edges.append(result)
-            prior, failed = result.stats.get("prior"), result.stats.get("prior_failed")
-            reason = ("" if prior is None else f"from link prior {prior[0]}-{prior[1]}") if failed is None else \
-                f"from features (link prior {failed[0]}-{failed[1]} refused)"
-            report["rows"].append((candidate, "verified", reason))
+            prior = result.stats.get("prior")
+            report["rows"].append((candidate, "verified", "" if prior is None else f"from link prior {prior[0]}-{prior[1]}"))
         else:
             gate = result.reason.split(":")[0]
             rejections[gate] = rejections.get(gate, 0) + 1

@@ -478,69 +478,28 @@ def test_link_priors_are_the_same_on_two_threads(two_places):
             np.testing.assert_allclose(a.T_ij, b.T_ij, rtol=0, atol=5e-4)
 
 
-def test_a_derived_edge_seeds_no_other_pair(two_places):
-    """Only an edge verified from its own features is a link prior: a pair nearer to an edge
-    that came from a prior takes that edge's seed instead (slides would add up along a chain)."""
+def test_a_pair_from_a_prior_must_fit_as_tightly_as_its_chains_root(two_places):
+    """A pair from a prior must fit about as tightly as the pair from features its chain started
+    at (link_prior_rmse_ratio, link_prior_rmse_slack_m): a looser fit is refused (a slide along
+    a corridor fits loosely), and a derived edge passes its root's RMSE on to the pairs it seeds."""
+    import dataclasses
+
     keyframes, _ = two_places
     link = {"sequences": (0, 1)}
     queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link), LoopCandidate(2, 3, 0.7, link)]
     verifier = Verifier(keyframes, VerifyConfig())
-    tried = verifier.verify_queue(queue, workers=1)
-    assert [r.stats.get("prior") for _, r in tried[:2]] == [None, [0, 2]]
-    # (1, 3) is nearer to (2, 3), but came from a prior: (2, 3) starts from (0, 2)
-    assert [0, 2] in (tried[2][1].stats.get("prior"), tried[2][1].stats.get("prior_failed"))
-    assert (2, 3, 0, 2) in verifier.pair_seconds and (2, 3, 1, 3) not in verifier.pair_seconds
+    (_, root), (_, derived), (_, third) = verifier.verify_queue(queue, workers=1)
+    assert "prior" not in root.stats
+    assert derived.stats["prior"] == [0, 2] and derived.stats["prior_rmse"] == root.stats["rmse"]
+    # (2, 3) is nearer to (1, 3) than to (0, 2): seeded by the derived edge, judged by the root
+    assert third.stats["prior"] == [1, 3] and third.stats["prior_rmse"] == root.stats["rmse"]
 
-
-def test_a_pair_that_fits_looser_than_its_seed_is_verified_from_its_features(two_places):
-    """A pair from a prior must fit about as tightly as its seed did (link_prior_rmse_ratio,
-    link_prior_rmse_slack_m): a looser fit is refused from the prior's pose, and the pair is then
-    verified from its own features, both attempts charged."""
-    keyframes, truth = two_places
-    link = {"sequences": (0, 1)}
-    queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link)]
-    (_, seed), (_, derived) = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
-    assert derived.stats["prior"] == [0, 2] and derived.stats["prior_rmse"] == seed.stats["rmse"]
-    # stricter than this derived pair fits (its RMSE is within 10 % of its seed's here)
-    ratio = 0.5 * derived.stats["rmse"] / seed.stats["rmse"]
+    # stricter than this derived pair fits (its RMSE is within a few % of its root's here)
+    ratio = 0.5 * derived.stats["rmse"] / root.stats["rmse"]
     strict = VerifyConfig(link_prior_rmse_ratio=ratio, link_prior_rmse_slack_m=0.0)
-    refused = Verifier(keyframes, strict).verify(queue[1], seed)
+    refused = Verifier(keyframes, strict).verify(queue[1], root)
     assert isinstance(refused, Rejection) and "from the link prior's pose" in refused.reason, refused
-
-    verifier = Verifier(keyframes, strict)
-    (_, first), (_, second) = verifier.verify_queue(queue, workers=1)
-    assert isinstance(second, LoopEdge) and "prior" not in second.stats and "matches" in second.stats
-    assert second.stats["prior_failed"] == [0, 2]
-    metres, degrees = _off(second.T_ij, truth[1], truth[3])
-    assert metres < 0.02 and degrees < 1.0
-    # the failed attempt is charged with the one from features
-    assert verifier.cost_of([(queue[1], second)]) == pytest.approx(verifier.cost([(1, 3, 0, 2), (1, 3)]))
-    assert verifier.pair_seconds[(1, 3, 0, 2)] > 0
-
-
-def test_a_failed_link_prior_is_verified_from_features(two_places, monkeypatch):
-    """Where the prior's carried pose fails a gate (here 25 cm off), the pair is verified from its
-    features: the place is not lost for a bad carry, and the two attempts are both charged."""
-    import slam.frontend.verify as verify_module
-
-    keyframes, truth = two_places
-    real = verify_module.carried_pose
-
-    def off_by_25_cm(prior, kfs, i, j):
-        pose = real(prior, kfs, i, j).copy()
-        pose[:3, 3] += [0.25, 0.0, 0.0]
-        return pose
-
-    monkeypatch.setattr(verify_module, "carried_pose", off_by_25_cm)
-    link = {"sequences": (0, 1)}
-    queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link)]
-    verifier = Verifier(keyframes, VerifyConfig())
-    (_, first), (_, second) = verifier.verify_queue(queue, workers=1)
-    assert isinstance(first, LoopEdge)
-    assert isinstance(verifier._results[(1, 3, 0, 2)], Rejection)
-    assert isinstance(second, LoopEdge) and "prior" not in second.stats, second
-    assert second.stats["prior_failed"] == [0, 2]
-    metres, degrees = _off(second.T_ij, truth[1], truth[3])
-    assert metres < 0.02 and degrees < 1.0
-    charged = verifier.cost_of(list(zip(queue, [first, second])))
-    assert charged == pytest.approx(verifier.cost([(0, 2), (1, 3, 0, 2), (1, 3)]))
+    # the same pose from a derived prior is judged by that prior's root, not by its own fit
+    loose = dataclasses.replace(derived, stats={**derived.stats, "rmse": 1.0})
+    again = Verifier(keyframes, strict).verify(queue[1], dataclasses.replace(loose, i=0, j=2, T_ij=root.T_ij))
+    assert isinstance(again, Rejection) and "from the link prior's pose" in again.reason, again

@@ -44,10 +44,12 @@ not counted), so the same budget reaches far more of a link's pairs.
 Where the odometry between the keyframes is off by more than the ICP can pull in, and the
 geometry is a corridor or a wall, the ICP from the carried pose settles on a slide that passes
 the gates (measured on the demo's frames: kf 177 -> 179 tracked 7.9 cm / 2.7 deg off, the
-derived edge 17 cm off with an RMSE of 8.6 mm, its seed's 1.7 mm). So a pair from a prior must
-fit about as tightly as its seed did (``link_prior_rmse_ratio``), only pairs verified from
-their own features seed (no chains, whose slides add up), and a pair whose prior fails any
-gate is verified from its features (:meth:`Verifier.verify_queue`).
+derived edge 17 cm off with an RMSE of 8.6 mm, its seed's 1.7 mm), and as derived edges seed
+the next pairs such slides add up along a chain. So a pair from a prior must fit about as
+tightly as the pair verified from features at the root of its chain did
+(``link_prior_rmse_ratio``, ``link_prior_rmse_slack_m``). A pair whose prior fails is not
+retried from its features: on the rendered office walk retrying cost a third of the pairs the
+budget reached, and more ATE than it recovered (benchmarks/README.md, session 19).
 
 The result is a :class:`LoopEdge` with ``T_ij = inv(T_world_i) @ T_world_j`` or a
 :class:`Rejection` naming the gate that failed; rejections are counted, never silent.
@@ -150,7 +152,9 @@ class Verifier:
             else:
                 result = self._register(self.keyframes[i], self.keyframes[j],
                                         carried_pose(prior, self.keyframes, i, j),
-                                        {"prior": [prior.i, prior.j], "prior_rmse": prior.stats.get("rmse")},
+                                        # the fit of the pair from features its chain started at
+                                        {"prior": [prior.i, prior.j],
+                                         "prior_rmse": prior.stats.get("prior_rmse", prior.stats.get("rmse"))},
                                         candidate.score)
             # fallback features computed (or waited for) inside are charged to their keyframes
             elapsed = time.perf_counter() - start - (getattr(self._thread, "feature_s", 0.0) - in_features)
@@ -177,11 +181,10 @@ class Verifier:
         ``link_prior`` (default ``config.link_prior``): a candidate that names its sequence-graph
         link (``why["sequences"]``, the hierarchical mode) is verified from the pose of an edge
         already verified in the same link (see :meth:`verify`; of those earlier in the queue,
-        the nearest in keyframe index, and only edges verified from their own features that
-        ``prior_ok`` passes: the pipeline's agree with the odometry, as the loop acceptance tests
-        them), else from its features; where the prior's pose fails a gate, from its features
-        too (both attempts charged). A candidate starts only once every earlier one of its link
-        is done, so its prior is the same on any number of workers."""
+        the nearest in keyframe index, and only edges ``prior_ok`` passes: the pipeline's agree
+        with the odometry, as the loop acceptance tests them), else from its features. A
+        candidate starts only once every earlier one of its link is done, so its prior is the
+        same on any number of workers."""
         self.take_background()
         use_prior = self.config.link_prior if link_prior is None else link_prior
         tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
@@ -190,10 +193,9 @@ class Verifier:
 
         def finish(k: int, candidate: LoopCandidate, result) -> None:
             tried[k] = (candidate, result)
-            done.extend(result_keys(candidate, result))
+            done.append(result_key(candidate, result))
             link = link_of(candidate) if use_prior else None
-            # only edges from the pair's own features seed: a derived edge's slide would carry on
-            if (link is not None and isinstance(result, LoopEdge) and "prior" not in result.stats
+            if (link is not None and isinstance(result, LoopEdge)
                     and (self.prior_ok is None or self.prior_ok(result))):
                 verified.setdefault(link, []).append((k, result))
             if on_done is not None:
@@ -212,7 +214,7 @@ class Verifier:
             for k, candidate in enumerate(queue):
                 if spent():
                     break
-                finish(k, candidate, self._verify_linked(candidate, prior(k, candidate)))
+                finish(k, candidate, self.verify(candidate, prior(k, candidate)))
         else:
             self._sharing = workers
             try:
@@ -245,7 +247,7 @@ class Verifier:
                         break
                     started.add(ready)
                     candidate = queue[ready]
-                    running[pool.submit(self._verify_linked, candidate, prior(ready, candidate))] = (ready, candidate)
+                    running[pool.submit(self.verify, candidate, prior(ready, candidate))] = (ready, candidate)
                 if not running:
                     return
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
@@ -254,15 +256,6 @@ class Verifier:
                     if links[k] is not None:
                         unfinished[links[k]].remove(k)
                     finish(k, candidate, future.result())
-
-    def _verify_linked(self, candidate: LoopCandidate, prior: Optional[LoopEdge]) -> Union[LoopEdge, Rejection]:
-        """:meth:`verify` from ``prior``; where the prior's pose fails a gate, the result from the
-        pair's features, its stats naming the failed prior (``prior_failed``, charged too)."""
-        first = self.verify(candidate, prior)
-        if prior is None or isinstance(first, LoopEdge):
-            return first
-        second = self.verify(candidate)
-        return dataclasses.replace(second, stats={**second.stats, "prior_failed": [prior.i, prior.j]})
 
     def take_background(self) -> None:
         """Stop the ``background`` worker and keep the fallback features it finished: each is
@@ -287,7 +280,7 @@ class Verifier:
 
     def cost_of(self, tried: Sequence[tuple[LoopCandidate, Union[LoopEdge, Rejection]]]) -> float:
         """:meth:`cost` of what :meth:`verify_queue` returned."""
-        return self.cost([key for c, r in tried for key in result_keys(c, r)])
+        return self.cost([result_key(c, r) for c, r in tried])
 
     def release(self) -> None:
         """Drop the per-keyframe features and images (the ASIFT ones are ~1.5 MB a keyframe) and
@@ -417,7 +410,7 @@ class Verifier:
         if seed_rmse is not None and rmse > cfg.link_prior_rmse_ratio * seed_rmse + cfg.link_prior_rmse_slack_m:
             # the same two places registered from features fit this tightly: a looser fit from a
             # carried pose is a slide (a corridor, a wall) or a pose the ICP did not pull in
-            return Rejection(kf_i.id, kf_j.id, f"rmse: {rmse:.4f} from the link prior's pose, its seed "
+            return Rejection(kf_i.id, kf_j.id, f"rmse: {rmse:.4f} from the link prior's pose, its root "
                              f"{seed_rmse:.4f} (link_prior_rmse_ratio {cfg.link_prior_rmse_ratio})", stats)
         if stats["icp_shift_m"] > cfg.max_icp_shift or stats["icp_turn_deg"] > cfg.max_icp_turn:
             return Rejection(kf_i.id, kf_j.id, f"icp moved the {start} pose: "
@@ -522,14 +515,6 @@ def result_key(candidate: LoopCandidate, result: Union[LoopEdge, Rejection]) -> 
     """:func:`pair_key` of a verified candidate, from its result's stats."""
     prior = (result.stats or {}).get("prior")
     return (candidate.i, candidate.j) if prior is None else (candidate.i, candidate.j, *prior)
-
-
-def result_keys(candidate: LoopCandidate, result: Union[LoopEdge, Rejection]) -> list[tuple]:
-    """The keys of every attempt behind a result of :meth:`Verifier.verify_queue`: its
-    :func:`result_key` and, where a link prior failed first, that attempt's."""
-    failed = (result.stats or {}).get("prior_failed")
-    keys = [result_key(candidate, result)]
-    return keys if failed is None else [(candidate.i, candidate.j, *failed), *keys]
 
 
 def nearest_edge(candidate: LoopCandidate, edges: Sequence[LoopEdge]) -> Optional[LoopEdge]:
