@@ -14,7 +14,12 @@ core as ``TSDFMap.integrate`` runs it), mesh extraction time, vertices, and
 - agreement with the first variant: the share of its vertices within 1 cm / 2 cm of this
   variant's mesh (the first variant against itself is 1.0);
 - colour against the first variant: the mean absolute RGB difference (0-255) between each of
-  its vertices and the nearest vertex of this mesh.
+  its vertices and the nearest vertex of this mesh;
+- on any data, how well the mesh explains the depth it was fused from: every 10th frame's depth
+  against the mesh's depth cast from the same pose (Open3D's RaycastingScene), the share of
+  its valid pixels whose cast depth is within 2 cm, and the median |difference| of those (mm).
+  A truncation band too thin for the poses' errors leaves holes and double surfaces, which
+  lower the share.
 
     python benchmarks/fusion_quality.py synth:office:300:kinect-registered
     python benchmarks/fusion_quality.py ../shared/data/tum_fr1_rpy --poses OUT/trajectory.tum \
@@ -92,6 +97,33 @@ def seen_surface(scene, frames, poses, intrinsics, step: int = 10, grid: int = 8
     return scene.raycaster.compute_closest_points(query)["points"].numpy()
 
 
+def depth_explained(mesh, frames, poses, intrinsics, step: int = 10) -> tuple[float, float]:
+    """(share of valid depth pixels the mesh's cast depth is within 2 cm of, median |difference|
+    of those in mm) over every ``step``-th frame."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    k = intrinsics
+    K = o3d.core.Tensor(k.matrix, o3d.core.float64)
+    near, diffs, total = 0, [], 0
+    for f in range(0, len(frames), step):
+        rays = scene.create_rays_pinhole(K, o3d.core.Tensor(np.linalg.inv(poses[f]), o3d.core.float64), k.width, k.height)
+        t = scene.cast_rays(rays)["t_hit"].numpy()
+        direction = rays.numpy()[..., 3:]
+        # t_hit is along unit-less ray directions: the depth is t times the direction's z in the camera
+        z_dir = (direction @ np.linalg.inv(poses[f])[:3, :3].T)[..., 2]
+        cast = t * z_dir
+        depth = frames[f].depth
+        valid = depth > 0
+        total += int(valid.sum())
+        diff = np.abs(cast - depth)[valid & np.isfinite(cast)]
+        close = diff <= 0.02
+        near += int(close.sum())
+        diffs.append(diff[close])
+    return near / max(total, 1), float(np.median(np.concatenate(diffs)) * 1000.0) if near else float("nan")
+
+
 def colour_difference(reference, mesh) -> float:
     """Mean absolute RGB difference (0-255) of each reference vertex to the nearest vertex of mesh."""
     from scipy.spatial import cKDTree
@@ -139,7 +171,7 @@ def main() -> None:
     seen = None if scene is None else seen_surface(scene, frames, poses, dataset.intrinsics)
     header = ["variant", "fused", "integrate ms/frame", "integrate s", "extract s", "vertices",
               "accuracy median / p90 / p99 (mm)", "true surface @1 / 2 cm", "first variant's @1 / 2 cm",
-              "colour diff"]
+              "colour diff", "depth explained @2 cm / median (mm)"]
     rows = []
     reference = None
     for text in args.variant if args.variant is not None else DEFAULT_VARIANTS:
@@ -156,7 +188,8 @@ def main() -> None:
         near = distance_to(mesh, np.asarray(reference.vertices))
         rows.append([text or "default", fused, 1000.0 * integrated / fused, integrated, extracted, len(vertices),
                      accuracy, completeness, f"{np.mean(near <= 0.01):.3f} / {np.mean(near <= 0.02):.3f}",
-                     colour_difference(reference, mesh)])
+                     colour_difference(reference, mesh),
+                     "{:.3f} / {:.2f}".format(*depth_explained(mesh, frames, poses, dataset.intrinsics))])
         print(f"# {text or 'default'} done", flush=True)
     print(format_table(header, rows))
 

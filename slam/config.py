@@ -291,7 +291,15 @@ class MappingConfig(_Closed):
     )
     depth_min: float = Field(0.1, ge=0, description="nearer depth is ignored (m)")
     depth_max: float = Field(3.0, gt=0, description="farther depth is ignored (m)")
-    trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation, in voxels")
+    trunc_voxel_multiplier: float = Field(
+        4.0, gt=0,
+        description="TSDF truncation, in voxels (Open3D's examples use 8). Measured with "
+                    "benchmarks/fusion_quality.py (session 19): at 4 the integration takes 20-38 % less "
+                    "time (fewer blocks in the band) for a mesh as accurate and complete against the "
+                    "rendered office's true surfaces (p99 15 against 30 mm, ideal sensor) that explains "
+                    "the fused depth as well or better (tum_fr1_rpy at its SLAM poses: 78.4 against 77.0 % "
+                    "of pixels within 2 cm)",
+    )
     weight_threshold: float = Field(
         1.0, gt=0,
         description="a voxel is meshed when its weight (fused frames that saw it) is above this: "
