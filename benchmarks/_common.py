@@ -215,3 +215,17 @@ def shared_stages(spec: str, out: Path, width: int, height: int, overrides: list
                               verifier=verifier, timings=timings)
     finally:
         features.close()
+
+
+def parse_variant(text: str) -> dict:
+    """``"method=hybrid,scale=1.0"`` -> {"method": "hybrid", "scale": 1.0}; "" -> {}: one variant of
+    a config section's fields, values parsed as YAML (tracking_ablation.py, fusion_quality.py)."""
+    import yaml
+
+    overrides = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        if "=" not in item:
+            raise SystemExit(f"bad variant item {item!r}: use key=value")
+        key, value = item.split("=", 1)
+        overrides[key.strip()] = yaml.safe_load(value)
+    return overrides

@@ -37,22 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import commit, format_table, machine_line, parse_synthetic, render_synthetic
+from _common import commit, format_table, machine_line, parse_synthetic, parse_variant, render_synthetic
 
 DEFAULT_VARIANTS = ["", "integrate_every=2", "integrate_every=3", "trunc_voxel_multiplier=4",
                     "scale=0.5"]
-
-
-def parse_variant(text: str) -> dict:
-    import yaml
-
-    overrides = {}
-    for item in filter(None, (part.strip() for part in text.split(","))):
-        if "=" not in item:
-            raise SystemExit(f"bad variant item {item!r}: use key=value")
-        key, value = item.split("=", 1)
-        overrides[key.strip()] = yaml.safe_load(value)
-    return overrides
 
 
 def fuse_variant(frames, poses, intrinsics, overrides: dict):

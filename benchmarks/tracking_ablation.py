@@ -25,22 +25,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import yaml
-
-from _common import data_dir, format_table, machine_line, parse_synthetic, render_synthetic
+from _common import data_dir, format_table, machine_line, parse_synthetic, parse_variant, render_synthetic
 
 DEFAULT_VARIANTS = ["", "features=0", "method=hybrid", "scale=1.0", "voxel_size=0.02", "depth_max=3.0"]
-
-
-def parse_variant(text: str) -> dict:
-    """``"method=hybrid,scale=1.0"`` -> {"method": "hybrid", "scale": 1.0}; "" -> {}."""
-    overrides = {}
-    for item in filter(None, (part.strip() for part in text.split(","))):
-        if "=" not in item:
-            raise SystemExit(f"bad variant item {item!r}: use key=value")
-        key, value = item.split("=", 1)
-        overrides[key.strip()] = yaml.safe_load(value)
-    return overrides
 
 
 def _seed(seed: int) -> None:
