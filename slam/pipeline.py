@@ -464,7 +464,7 @@ def _write_loops(out_dir: Path, report: dict, graph: PoseGraphResult,
     for candidate, fate, reason in report["rows"]:
         pair = (candidate.i, candidate.j)
         if fate == "verified" and pair in inconsistent:
-            fate, reason = "inconsistent", f"{inconsistent[pair]}; {reason}".rstrip("; ")
+            fate, reason = "inconsistent", "; ".join(filter(None, (inconsistent[pair], reason)))
         elif fate == "verified":
             fate = "accepted" if pair in kept else "pruned by optimisation" if pair in pruned else fate
         if candidate.why.get("mode") == "injected":

@@ -193,6 +193,16 @@ def mahalanobis2(T_expected: np.ndarray, T_measured: np.ndarray, covariance: np.
     return float(e @ np.linalg.solve(covariance, e))
 
 
+def odometry_d2(chain: OdometryChain, loop, loop_covariance: np.ndarray) -> float | None:
+    """Test 1's statistic: the squared Mahalanobis distance of a loop (i, j, T_ij) from the
+    odometry between its keyframes, under both covariances; None across a tracking break
+    (nothing to compare with)."""
+    T_odo, cov_odo = chain.between(loop.i, loop.j)
+    if np.max(np.diag(cov_odo)) >= UNBOUNDED / 10:
+        return None
+    return mahalanobis2(T_odo, loop.T_ij, cov_odo + loop_covariance)
+
+
 def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequence[np.ndarray],
                  config: PoseGraphConfig) -> AcceptanceResult:
     """The loops (objects with i, j, T_ij) that pass the consistency tests of the module docstring.
@@ -209,14 +219,9 @@ def accept_loops(loops: Sequence, chain: OdometryChain, loop_covariances: Sequen
     chain.prepare([(loop.i, loop.j) for loop in loops])
     survivors = []
     for k, loop in enumerate(loops):
-        T_odo, cov_odo = chain.between(loop.i, loop.j)
-        if np.max(np.diag(cov_odo)) >= UNBOUNDED / 10:
-            result.odometry_d2[k] = None  # across a tracking break: nothing to compare with
-            survivors.append(k)
-            continue
-        d2 = mahalanobis2(T_odo, loop.T_ij, cov_odo + loop_covariances[k])
+        d2 = odometry_d2(chain, loop, loop_covariances[k])
         result.odometry_d2[k] = d2
-        if d2 <= threshold:
+        if d2 is None or d2 <= threshold:
             survivors.append(k)
         else:
             result.reasons[k] = f"inconsistent with odometry: chi2 {d2:.1f} > {threshold:.1f}"
@@ -244,12 +249,8 @@ def odometry_test(odometry_edges: Sequence, config: PoseGraphConfig) -> Callable
     threshold = float(chi2.ppf(config.consistency_confidence, 6))
 
     def consistent(loop) -> bool:
-        if max(loop.i, loop.j) > len(chain.steps):
-            return True
-        T_odo, cov_odo = chain.between(loop.i, loop.j)
-        if np.max(np.diag(cov_odo)) >= UNBOUNDED / 10:
-            return True
-        return mahalanobis2(T_odo, loop.T_ij, cov_odo + covariance_of(loop.information)) <= threshold
+        d2 = odometry_d2(chain, loop, covariance_of(loop.information))
+        return d2 is None or d2 <= threshold
 
     return consistent
 

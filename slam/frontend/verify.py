@@ -189,7 +189,9 @@ class Verifier:
         use_prior = self.config.link_prior if link_prior is None else link_prior
         tried: dict[int, tuple[LoopCandidate, Union[LoopEdge, Rejection]]] = {}
         done: list[tuple] = []
-        verified: dict = {}  # link -> [(queue position, edge)]
+        # link -> its verified edges that may seed, in queue order: a link's candidates run one
+        # after another (each waits for the earlier ones), so these are all before the next one
+        verified: dict = {}
 
         def finish(k: int, candidate: LoopCandidate, result) -> None:
             tried[k] = (candidate, result)
@@ -197,24 +199,22 @@ class Verifier:
             link = link_of(candidate) if use_prior else None
             if (link is not None and isinstance(result, LoopEdge)
                     and (self.prior_ok is None or self.prior_ok(result))):
-                verified.setdefault(link, []).append((k, result))
+                verified.setdefault(link, []).append(result)
             if on_done is not None:
                 on_done()
 
         def spent() -> bool:
             return bool(budget_s) and self.cost(done) >= budget_s
 
-        def prior(k: int, candidate: LoopCandidate) -> Optional[LoopEdge]:
+        def prior(candidate: LoopCandidate) -> Optional[LoopEdge]:
             link = link_of(candidate) if use_prior else None
-            # in queue order, whatever order threads finished them in: ties go to the earliest
-            return nearest_edge(candidate, [e for at, e in sorted(verified.get(link, ()), key=lambda v: v[0])
-                                            if at < k]) if link else None
+            return nearest_edge(candidate, verified.get(link, ())) if link else None  # ties: the earliest
 
         if workers <= 1:
             for k, candidate in enumerate(queue):
                 if spent():
                     break
-                finish(k, candidate, self.verify(candidate, prior(k, candidate)))
+                finish(k, candidate, self.verify(candidate, prior(candidate)))
         else:
             self._sharing = workers
             try:
@@ -247,7 +247,7 @@ class Verifier:
                         break
                     started.add(ready)
                     candidate = queue[ready]
-                    running[pool.submit(self.verify, candidate, prior(ready, candidate))] = (ready, candidate)
+                    running[pool.submit(self.verify, candidate, prior(candidate))] = (ready, candidate)
                 if not running:
                     return
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
