@@ -60,14 +60,20 @@ def fuse_variant(frames, poses, intrinsics, overrides: dict):
     return len(picks), integrated, time.perf_counter() - start, mesh
 
 
-def distance_to(mesh, points: np.ndarray) -> np.ndarray:
-    """Distance (m) from points (N, 3) to the triangles of a legacy mesh."""
+def raycasting_scene(mesh):
+    """Open3D's RaycastingScene of a legacy mesh (distances and cast depth against it)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+    return scene
 
+
+def distance_to(scene, points: np.ndarray) -> np.ndarray:
+    """Distance (m) from points (N, 3) to the triangles of a :func:`raycasting_scene`."""
+    import open3d as o3d
+
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 def seen_surface(scene, frames, poses, intrinsics, step: int = 10, grid: int = 8) -> np.ndarray:
     """Points (N, 3) of the scene's true surfaces that the frames saw (see the module doc)."""
@@ -85,13 +91,11 @@ def seen_surface(scene, frames, poses, intrinsics, step: int = 10, grid: int = 8
     return scene.raycaster.compute_closest_points(query)["points"].numpy()
 
 
-def depth_explained(mesh, frames, poses, intrinsics, step: int = 10) -> tuple[float, float]:
-    """(share of valid depth pixels the mesh's cast depth is within 2 cm of, median |difference|
+def depth_explained(scene, frames, poses, intrinsics, step: int = 10) -> tuple[float, float]:
+    """(share of valid depth pixels the cast depth of a :func:`raycasting_scene` is within 2 cm of, median |difference|
     of those in mm) over every ``step``-th frame."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     k = intrinsics
     K = o3d.core.Tensor(k.matrix, o3d.core.float64)
     near, diffs, total = 0, [], 0
@@ -165,19 +169,20 @@ def main() -> None:
     for text in args.variant if args.variant is not None else DEFAULT_VARIANTS:
         fused, integrated, extracted, mesh = fuse_variant(frames, poses, dataset.intrinsics, parse_variant(text))
         vertices = np.asarray(mesh.vertices)
+        cast = raycasting_scene(mesh)  # one per mesh, for every measure against it
         accuracy = completeness = "-"
         if scene is not None:
             d = scene.distance_to_surfaces(vertices) * 1000.0
             accuracy = " / ".join(f"{v:.1f}" for v in np.percentile(d, [50, 90, 99]))
-            covered = distance_to(mesh, seen)
+            covered = distance_to(cast, seen)
             completeness = f"{np.mean(covered <= 0.01):.3f} / {np.mean(covered <= 0.02):.3f}"
         if reference is None:
             reference = mesh
-        near = distance_to(mesh, np.asarray(reference.vertices))
+        near = distance_to(cast, np.asarray(reference.vertices))
         rows.append([text or "default", fused, 1000.0 * integrated / fused, integrated, extracted, len(vertices),
                      accuracy, completeness, f"{np.mean(near <= 0.01):.3f} / {np.mean(near <= 0.02):.3f}",
                      colour_difference(reference, mesh),
-                     "{:.3f} / {:.2f}".format(*depth_explained(mesh, frames, poses, dataset.intrinsics))])
+                     "{:.3f} / {:.2f}".format(*depth_explained(cast, frames, poses, dataset.intrinsics))])
         print(f"# {text or 'default'} done", flush=True)
     print(format_table(header, rows))
 
