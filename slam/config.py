@@ -642,6 +642,15 @@ class VerifyConfig(_Closed):
         0.001, ge=0, description="link priors: what a pair from a prior may fit looser than link_prior_rmse_ratio "
                                  "times its root's RMSE (m): the depth noise a tight root's RMSE leaves out",
     )
+    link_prior_max_root_rmse_m: Optional[float] = Field(
+        0.004, gt=0,
+        description="link priors: a pair verified from its features seeds its link only if its ICP RMSE is at most "
+                    "this (m); none: any that agrees with the odometry. A loose root lets its derived pairs fit "
+                    "loosely too (link_prior_rmse_ratio is relative to it), and a wrong root's pose is copied "
+                    "into every pair of its link: on the rendered office with an unregistered Kinect one root "
+                    "31 cm off (RMSE 9.8 mm) gave 24 derived edges 22-32 cm off, and hierarchical ended worse "
+                    "than no loop closure (benchmarks/README.md, session 20)",
+    )
     feature: Literal["asift", "rootsift", "sift"] = Field(
         "rootsift", description="local features matched first (rootsift at scale 1: the description stage's own)"
     )

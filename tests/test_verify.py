@@ -503,3 +503,25 @@ def test_a_pair_from_a_prior_must_fit_as_tightly_as_its_chains_root(two_places):
     loose = dataclasses.replace(derived, stats={**derived.stats, "rmse": 1.0})
     again = Verifier(keyframes, strict).verify(queue[1], dataclasses.replace(loose, i=0, j=2, T_ij=root.T_ij))
     assert isinstance(again, Rejection) and "from the link prior's pose" in again.reason, again
+
+
+def test_a_loosely_fitting_pair_from_features_seeds_no_link_prior(two_places):
+    """link_prior_max_root_rmse_m: a pair verified from its features whose ICP RMSE is above the
+    limit is kept as an edge but gives its link no prior, so the link's next pair is verified from
+    its own features; above the root's RMSE the prior is used as before."""
+    keyframes, _ = two_places
+    link = {"sequences": (0, 1)}
+    queue = [LoopCandidate(0, 2, 0.9, link), LoopCandidate(1, 3, 0.8, link)]
+    (_, root), (_, second) = Verifier(keyframes, VerifyConfig()).verify_queue(queue, workers=1)
+    assert isinstance(root, LoopEdge) and second.stats["prior"] == [0, 2]
+    rmse = root.stats["rmse"]
+
+    tight = VerifyConfig(link_prior_max_root_rmse_m=0.5 * rmse)
+    (_, root2), (_, second2) = Verifier(keyframes, tight).verify_queue(queue, workers=1)
+    assert isinstance(root2, LoopEdge) and root2.stats["rmse"] == pytest.approx(rmse, rel=1e-3)  # still an edge
+    assert isinstance(second2, LoopEdge) and "prior" not in second2.stats, second2.stats
+    assert "matches" in second2.stats  # from its own features
+
+    enough = VerifyConfig(link_prior_max_root_rmse_m=1.5 * rmse)
+    (_, _), (_, second3) = Verifier(keyframes, enough).verify_queue(queue, workers=1)
+    assert second3.stats["prior"] == [0, 2]
