@@ -61,7 +61,9 @@ def main() -> None:
     for label, spec, seed in jobs:
         folder, overrides = dataset_folder(spec, args.out / "data", width, height, args.overrides, seed=seed)
         config = load_config(None, overrides)
-        name = label.replace(":", "_")
+        # a folder given as a path names its run folder by its last component: the whole path
+        # joined to --out would be the dataset folder itself when absolute
+        name = (label if parse_synthetic(spec) else Path(label).name or "dataset").replace(":", "_")
         spec = label
         dataset = open_dataset(folder, config.dataset)
         start = time.perf_counter()

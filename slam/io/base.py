@@ -195,6 +195,7 @@ class RGBDDataset:
         report: Optional[DatasetReport] = None,
         depth_invalid_value: Optional[int] = None,
         distortion: Optional[tuple[float, ...]] = None,
+        depth_registration=None,
     ) -> None:
         self.name = name
         self.layout = layout
@@ -216,6 +217,11 @@ class RGBDDataset:
             self._undistort_maps = cv2.initUndistortRectifyMap(
                 k, np.array(self.distortion), None, k, (intrinsics.width, intrinsics.height), cv2.CV_32FC1
             )
+        # A separate depth camera's calibration (slam.io.registration): depth is re-projected
+        # into the colour camera on load, after the colour image's undistortion.
+        self.depth_registration = depth_registration
+        if depth_registration is not None:
+            log.info("depth registered to the colour camera on load (%s's depth_camera)", intrinsics_source)
         self.total_records = len(records)
         self._records = self._validate(self._select(records))
         self.timestamps = np.array([r.timestamp for r in self._records], dtype=np.float64)
@@ -237,8 +243,12 @@ class RGBDDataset:
         if self._undistort_maps is not None:
             map1, map2 = self._undistort_maps
             rgb = cv2.remap(rgb, map1, map2, cv2.INTER_LINEAR)
-            # Nearest neighbour: interpolating depth across an edge invents surfaces.
-            depth = cv2.remap(depth, map1, map2, cv2.INTER_NEAREST)
+            if self.depth_registration is None:
+                # Nearest neighbour: interpolating depth across an edge invents surfaces.
+                depth = cv2.remap(depth, map1, map2, cv2.INTER_NEAREST)
+        if self.depth_registration is not None:
+            # projected with the colour camera's pinhole model: already undistorted
+            depth = self.depth_registration.apply(depth)
         return Frame(index=index, timestamp=record.timestamp, rgb=rgb, depth=depth)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -310,11 +320,18 @@ class RGBDDataset:
                 raise DatasetError(
                     _depth_format_message(record.depth_path, depth.bit_depth, depth.channels)
                 )
-            if (color.width, color.height) != (depth.width, depth.height):
+            reg = self.depth_registration
+            if reg is not None and (depth.width, depth.height) != (reg.depth.width, reg.depth.height):
+                raise DatasetError(
+                    f"{record.depth_path} is {depth.width}x{depth.height} but intrinsics.json's depth_camera "
+                    f"is {reg.depth.width}x{reg.depth.height}"
+                )
+            if reg is None and (color.width, color.height) != (depth.width, depth.height):
                 raise DatasetError(
                     f"{record.color_path} is {color.width}x{color.height} but its depth "
                     f"{record.depth_path} is {depth.width}x{depth.height}; colour and depth must "
-                    f"be registered at the same resolution"
+                    f"be registered at the same resolution (or intrinsics.json must name the depth "
+                    f"camera: 'depth_camera')"
                 )
             if (color.width, color.height) != (self.intrinsics.width, self.intrinsics.height):
                 raise DatasetError(

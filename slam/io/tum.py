@@ -24,6 +24,7 @@ from slam.io.base import (
     read_optional_tum_ground_truth,
     RGBDDataset,
 )
+from slam.io.registration import DepthRegistration, depth_registration
 from slam.types import Intrinsics
 
 LAYOUT_TREE = """\
@@ -63,6 +64,19 @@ def tum_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str, 
     if custom.is_file():
         intrinsics, extra = read_intrinsics_json(custom)
         return intrinsics, str(custom), _distortion(extra.get("distortion"), custom)
+    return _named_intrinsics(root, report)
+
+
+def _tum_depth_registration(root: Path, intrinsics: Intrinsics) -> DepthRegistration | None:
+    """``intrinsics.json``'s optional ``depth_camera`` (an unregistered depth stream's camera)."""
+    custom = root / "intrinsics.json"
+    if not custom.is_file():
+        return None
+    _, extra = read_intrinsics_json(custom)
+    return depth_registration(extra.get("depth_camera"), intrinsics, custom)
+
+
+def _named_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str, tuple[float, ...] | None]:
     name = root.resolve().name.lower()
     for key, intrinsics in TUM_INTRINSICS.items():
         long_key = "freiburg" + key[2]
@@ -125,6 +139,7 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
     gt_path = root / "groundtruth.txt"
     ground_truth = read_optional_tum_ground_truth(gt_path)
     intrinsics, source, distortion = tum_intrinsics(root, report)
+    registration = _tum_depth_registration(root, intrinsics)
     return RGBDDataset(
         name=root.resolve().name,
         layout="tum",
@@ -138,4 +153,5 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
         ground_truth_source=gt_path if ground_truth is not None else None,
         report=report,
         distortion=distortion,
+        depth_registration=registration,
     )
