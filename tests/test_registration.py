@@ -90,8 +90,9 @@ def test_a_rotation_and_other_intrinsics_project_each_pixel_where_geometry_says(
         assert out[a, b] == pytest.approx(cloud[2][near].min(), abs=1e-5)
 
 
-def test_the_loader_registers_depth_named_in_intrinsics_json(tiny_dataset):
-    root, scene = tiny_dataset("tum")
+@pytest.mark.parametrize("layout", ["tum", "generic"])
+def test_the_loader_registers_depth_named_in_intrinsics_json(tiny_dataset, layout):
+    root, scene = tiny_dataset(layout)
     plain = open_dataset(root, DatasetConfig())
     data = json.loads((root / "intrinsics.json").read_text())
     k = scene.intrinsics
@@ -100,6 +101,7 @@ def test_the_loader_registers_depth_named_in_intrinsics_json(tiny_dataset):
     (root / "intrinsics.json").write_text(json.dumps(data))
     identity = open_dataset(root, DatasetConfig())
     assert identity.depth_registration is not None
+    assert not any("depth_camera" in w for w in identity.report.problems)  # a known key
     # the identity pose moves nothing (and fills no more than one-pixel holes)
     valid = plain[2].depth > 0
     np.testing.assert_allclose(identity[2].depth[valid], plain[2].depth[valid], atol=1e-6)

@@ -16,6 +16,7 @@ from slam.config import DatasetConfig
 from slam.errors import DatasetError
 from slam.io.base import DatasetReport, RGBDDataset, read_intrinsics_json, read_optional_tum_ground_truth
 from slam.io.pairing import COLOR_DIRS, dataset_options, find_folder_pair, pair_records
+from slam.io.registration import depth_registration
 
 LAYOUT_TREE = """\
 <dataset>/
@@ -58,6 +59,7 @@ def open_generic(root: Path, config: DatasetConfig) -> RGBDDataset:
             f"(depth_scale: raw depth units per metre; fps: frame rate for the timestamps)"
         )
     intrinsics, extras = read_intrinsics_json(path)
+    registration = depth_registration(extras.pop("depth_camera", None), intrinsics, path)
     options = dataset_options(
         extras, path, report, {"depth_scale": DEPTH_SCALE, "fps": FRAME_RATE_HZ}
     )
@@ -77,4 +79,5 @@ def open_generic(root: Path, config: DatasetConfig) -> RGBDDataset:
         ground_truth=ground_truth,
         ground_truth_source=gt_path if ground_truth is not None else None,
         report=report,
+        depth_registration=registration,
     )
