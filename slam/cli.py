@@ -358,7 +358,8 @@ def _check_sensor(ctx: click.Context, param: click.Parameter, value: str) -> str
 
 
 _SENSOR_HELP = ("sensor defects preset: ideal (one perfect camera), kinect-registered, kinect-unregistered, "
-                "kinect-registered-rs (see slam.synth.sensor)")
+                "kinect-unregistered-calibrated (its depth camera in intrinsics.json), kinect-registered-rs "
+                "(see slam.synth.sensor)")
 
 
 @cli.command("synth")

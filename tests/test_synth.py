@@ -409,6 +409,41 @@ def test_registered_depth_is_reprojected_into_the_colour_camera_imperfectly(scen
     assert 0.01 < holes < 0.15 and unregistered_holes == 0.0  # shadows and borders nothing lands on
 
 
+def test_a_calibrated_unregistered_render_is_registered_by_the_reader(tmp_path):
+    """kinect-unregistered-calibrated writes its depth camera (with the registration's
+    miscalibration) into intrinsics.json; the TUM reader then registers depth on load, so frames
+    read from it pair colour with depth about as well as the driver-registered preset's do, and far
+    better than the same render read as one camera."""
+    from slam.config import DatasetConfig
+    from slam.io import open_dataset
+
+    def frames(sensor: str):
+        result = render_dataset(tmp_path / sensor, scene="room", seed=0, width=160, height=120, n_frames=12,
+                                sensor=sensor, progress=False)
+        return open_dataset(result.out_dir, DatasetConfig())
+
+    calibrated = frames("kinect-unregistered-calibrated")
+    data = json.loads((calibrated.root / "intrinsics.json").read_text())
+    assert set(data["depth_camera"]) >= {"width", "height", "intrinsic_matrix", "T_color_depth"}
+    assert calibrated.depth_registration is not None
+    truth = frames("kinect-registered")  # the same defects, registered by the "driver"
+    # the same depth read as one camera: the calibration dropped from a copy of intrinsics.json
+    del data["depth_camera"]
+    (calibrated.root / "intrinsics.json").write_text(json.dumps(data))
+    as_one = open_dataset(calibrated.root, DatasetConfig())
+
+    def median_error(ds) -> float:
+        errors = []
+        for k in (3, 8):
+            d, t = ds[k].depth, truth[k].depth
+            ok = (d > 0) & (t > 0)
+            errors.append(np.median(np.abs(d - t)[ok]))
+        return float(np.mean(errors))
+
+    e_registered, e_one = median_error(calibrated), median_error(as_one)
+    assert e_registered < 0.5 * e_one, (e_registered, e_one)
+
+
 def test_depth_is_sampled_later_at_the_interpolated_pose(scenes):
     scene = scenes["room"]
     walk = _walk(scene)

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from slam.errors import SlamError
 from slam.io.atomic import atomic_write_text
 from slam.io.writers import write_dataset
 from slam.synth.noise import KinectNoise, NoiseBank, colour_noise
@@ -293,6 +294,18 @@ class SynthResult:
     sensor: str = "ideal"
 
 
+def _write_depth_camera(out_dir: Path, layout: str, model: SensorModel, intrinsics: Intrinsics) -> None:
+    """intrinsics.json's ``depth_camera`` for a calibrated unregistered sensor (slam.io.registration)."""
+    if layout not in ("tum", "generic"):
+        raise SlamError(f"sensor {model.name!r}: the reader registers depth for the tum and generic layouts only, "
+                        f"not {layout!r}")
+    path = out_dir / "intrinsics.json"
+    data = json.loads(path.read_text())
+    depth = model.depth_intrinsics(intrinsics)
+    data["depth_camera"] = {**depth.to_open3d_json(), "T_color_depth": model.registration_extrinsic().tolist()}
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+
+
 def render_dataset(
     out_dir: Path,
     scene: str = "room",
@@ -372,6 +385,8 @@ def render_dataset(
         "world_frame": "metres, z up, floor at z=0; poses T_world_cam, camera x right, y down, z forward",
         "sensor": model.to_json(intrinsics),
     }
+    if model.calibrated:
+        _write_depth_camera(out_dir, layout, model, intrinsics)
     atomic_write_text(out_dir / "synth.json", json.dumps(meta, indent=2) + "\n")
     log.info("rendered %d frames of %r (sensor %s) at %dx%d in %.1f s (%.1f frames/s, scene built in %.1f s)",
              len(trajectory), scene, model.name, width, height, seconds, fps, build_seconds)

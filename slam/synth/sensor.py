@@ -80,14 +80,20 @@ class SensorModel:
     """Range-growing bias: z_measured = depth_scale * z * (1 + depth_bias_per_m * z)."""
     rolling_shutter_s: float = 0.0
     """Readout time from the top to the bottom row (0: global shutter), both cameras."""
+    calibrated: bool = False
+    """Unregistered depth whose depth camera is written into intrinsics.json (``depth_camera``,
+    the intrinsics and the registration extrinsic, errors included), so the reader registers it."""
 
     def __post_init__(self) -> None:
         if self.depth_focal_scale <= 0 or self.depth_scale <= 0:
             raise ValueError(f"sensor {self.name!r}: depth_focal_scale and depth_scale must be positive")
         if self.rolling_shutter_s < 0:
             raise ValueError(f"sensor {self.name!r}: rolling_shutter_s must be >= 0")
-        if not self.registered and (any(self.registration_position_error_m) or any(self.registration_rotation_error_deg)):
-            raise ValueError(f"sensor {self.name!r}: registration errors need registered=True")
+        if not (self.registered or self.calibrated) and (any(self.registration_position_error_m)
+                                                          or any(self.registration_rotation_error_deg)):
+            raise ValueError(f"sensor {self.name!r}: registration errors need registered=True or calibrated=True")
+        if self.registered and self.calibrated:
+            raise ValueError(f"sensor {self.name!r}: registered depth needs no calibration for the reader")
 
     @property
     def ideal(self) -> bool:
@@ -179,6 +185,14 @@ SENSORS: dict[str, SensorModel] = {
         registration_rotation_error_deg=(0.12, -0.15, 0.05),
     ),
 }
+SENSORS["kinect-unregistered-calibrated"] = replace(
+    _KINECT, name="kinect-unregistered-calibrated",
+    description="kinect-unregistered with the depth camera's calibration in intrinsics.json (the same 3.7 mm / "
+                "0.2 deg miscalibration as kinect-registered's), which the reader registers on load",
+    calibrated=True,
+    registration_position_error_m=(0.003, -0.001, 0.002),
+    registration_rotation_error_deg=(0.12, -0.15, 0.05),
+)
 SENSORS["kinect-registered-rs"] = replace(
     SENSORS["kinect-registered"], name="kinect-registered-rs",
     description="kinect-registered plus a 30 ms rolling-shutter readout on both cameras",
