@@ -173,6 +173,10 @@ _KINECT = SensorModel(
     depth_bias_per_m=0.005,  # 1.5 cm at 2 m, 4.5 cm at 3 m: uncalibrated structured-light depth
 )
 
+# A factory calibration's error: 3.7 mm / 0.2 deg (the driver's registration, or the file given to the reader)
+_MISCALIBRATION = {"registration_position_error_m": (0.003, -0.001, 0.002),
+                   "registration_rotation_error_deg": (0.12, -0.15, 0.05)}
+
 SENSORS: dict[str, SensorModel] = {
     "ideal": SensorModel("ideal", "one perfect camera: depth registered, synchronous and unbiased"),
     "kinect-unregistered": _KINECT,
@@ -180,18 +184,14 @@ SENSORS: dict[str, SensorModel] = {
         _KINECT, name="kinect-registered",
         description="Kinect v1 with the driver's factory registration (depth reprojected into the colour "
                     "camera with a 3.7 mm / 0.2 deg miscalibrated extrinsic), 15 ms late, biased",
-        registered=True,
-        registration_position_error_m=(0.003, -0.001, 0.002),
-        registration_rotation_error_deg=(0.12, -0.15, 0.05),
+        registered=True, **_MISCALIBRATION,
     ),
 }
 SENSORS["kinect-unregistered-calibrated"] = replace(
     _KINECT, name="kinect-unregistered-calibrated",
     description="kinect-unregistered with the depth camera's calibration in intrinsics.json (the same 3.7 mm / "
                 "0.2 deg miscalibration as kinect-registered's), which the reader registers on load",
-    calibrated=True,
-    registration_position_error_m=(0.003, -0.001, 0.002),
-    registration_rotation_error_deg=(0.12, -0.15, 0.05),
+    calibrated=True, **_MISCALIBRATION,
 )
 SENSORS["kinect-registered-rs"] = replace(
     SENSORS["kinect-registered"], name="kinect-registered-rs",
