@@ -110,7 +110,7 @@ def test_the_loader_registers_depth_named_in_intrinsics_json(tiny_dataset, layou
     (root / "intrinsics.json").write_text(json.dumps(data))
     moved = open_dataset(root, DatasetConfig())[2].depth
     assert not np.allclose(moved, plain[2].depth)
-    expected = DepthRegistration(moved_k := k, moved_k, _shift(0.05)).apply(plain[2].depth)
+    expected = DepthRegistration(k, k, _shift(0.05)).apply(plain[2].depth)
     np.testing.assert_allclose(moved, expected, atol=1e-6)
 
 

@@ -131,10 +131,12 @@ class Verifier:
     prior_ok: Optional[Callable[[LoopEdge], bool]] = None  # which verified edges may serve as link priors (None: all)
 
     def _may_seed(self, edge: LoopEdge) -> bool:
-        """Whether ``edge`` may give its link's other pairs their pose: a pair from a prior passed
-        its root's fit already; a pair from features must fit within ``link_prior_max_root_rmse_m``."""
+        """Whether ``edge`` may give its link's other pairs their pose: it passes ``prior_ok``, and a
+        pair from features fits within ``link_prior_max_root_rmse_m`` (a pair from a prior passed its
+        root's fit already)."""
         limit = self.config.link_prior_max_root_rmse_m
-        return limit is None or "prior" in edge.stats or edge.stats.get("rmse", np.inf) <= limit
+        tight = limit is None or "prior" in edge.stats or edge.stats.get("rmse", np.inf) <= limit
+        return tight and (self.prior_ok is None or self.prior_ok(edge))
 
     def verify(self, candidate: LoopCandidate, prior: Optional[LoopEdge] = None) -> Union[LoopEdge, Rejection]:
         """LoopEdge (T_ij, information) for a candidate that passes every gate, else Rejection.
@@ -203,8 +205,7 @@ class Verifier:
             tried[k] = (candidate, result)
             done.append(result_key(candidate, result))
             link = link_of(candidate) if use_prior else None
-            if (link is not None and isinstance(result, LoopEdge) and self._may_seed(result)
-                    and (self.prior_ok is None or self.prior_ok(result))):
+            if link is not None and isinstance(result, LoopEdge) and self._may_seed(result):
                 verified.setdefault(link, []).append(result)
             if on_done is not None:
                 on_done()

@@ -13,7 +13,6 @@ several land on one pixel the nearest wins (a z-buffer), and pixels nothing land
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,14 +28,22 @@ EXPECTED = (
 )
 
 
-@dataclass(frozen=True)
 class DepthRegistration:
-    """The depth camera's intrinsics and pose (``T_color_depth``: x_color = T @ x_depth) and the
-    colour camera's intrinsics, into whose image :meth:`apply` re-projects depth."""
+    """Forward z-buffered reprojection of depth into the colour camera: every valid depth pixel
+    is back-projected with the depth camera's intrinsics, moved by ``T_color_depth`` (x_color =
+    T @ x_depth), projected into the colour camera and rounded to the nearest pixel; where several
+    land on one pixel the nearest wins, pixels nothing lands on are holes (0). The reader uses it
+    on load; the renderer (slam.synth) uses it as a driver's registration, holes kept."""
 
-    depth: Intrinsics
-    color: Intrinsics
-    T_color_depth: np.ndarray
+    def __init__(self, depth: Intrinsics, colour: Intrinsics, T_color_depth: np.ndarray) -> None:
+        self.depth, self.colour = depth, colour
+        self.T_color_depth = np.asarray(T_color_depth, dtype=np.float64)
+        T = self.T_color_depth
+        v, u = np.mgrid[0 : depth.height, 0 : depth.width]
+        rays = np.stack([(u - depth.cx) / depth.fx, (v - depth.cy) / depth.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+        # p_colour = z * (R @ ray) + t: the rotated rays are the same for every frame
+        self._rays = (rays @ T[:3, :3].T).astype(np.float32)
+        self._t = T[:3, 3].astype(np.float32)
 
     def apply(self, depth: np.ndarray, fill: bool = True) -> np.ndarray:
         """(H_d, W_d) float32 metres in the depth camera -> (H_c, W_c) float32 metres in the
@@ -46,24 +53,19 @@ class DepthRegistration:
                 f"depth image is {depth.shape[1]}x{depth.shape[0]} but intrinsics.json's depth_camera "
                 f"is {self.depth.width}x{self.depth.height}"
             )
-        v, u = np.nonzero(depth > 0)
-        z = depth[v, u].astype(np.float64)
-        d = self.depth
-        points = np.stack([(u - d.cx) * z / d.fx, (v - d.cy) * z / d.fy, z])
-        R, t = self.T_color_depth[:3, :3], self.T_color_depth[:3, 3:4]
-        x, y, zc = R @ points + t
-        c = self.color
-        ahead = zc > 1e-6
-        x, y, zc = x[ahead], y[ahead], zc[ahead]
-        uc = np.rint(c.fx * x / zc + c.cx).astype(np.int64)
-        vc = np.rint(c.fy * y / zc + c.cy).astype(np.int64)
-        inside = (uc >= 0) & (uc < c.width) & (vc >= 0) & (vc < c.height)
-        pixel = vc[inside] * c.width + uc[inside]
-        # a z-buffer: the nearest depth landing on each pixel (ufunc.at applies every one)
-        out = np.full(c.width * c.height, np.inf, dtype=np.float32)
-        np.minimum.at(out, pixel, zc[inside].astype(np.float32))
+        k = self.colour
+        z = depth.reshape(-1)
+        valid = np.flatnonzero(z > 0)
+        p = z[valid, None] * self._rays[valid] + self._t
+        p = p[p[:, 2] > 1e-3]
+        u = np.rint(k.fx * p[:, 0] / p[:, 2] + k.cx)
+        v = np.rint(k.fy * p[:, 1] / p[:, 2] + k.cy)
+        inside = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        index = v[inside].astype(np.int64) * k.width + u[inside].astype(np.int64)
+        out = np.full(k.width * k.height, np.inf, np.float32)
+        np.minimum.at(out, index, p[inside, 2])  # z-buffer: the nearest point per pixel (ufunc.at applies all)
         out[np.isinf(out)] = 0.0
-        out = out.reshape(c.height, c.width)
+        out = out.reshape(k.height, k.width)
         return fill_pinholes(out) if fill else out
 
 

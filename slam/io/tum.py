@@ -56,38 +56,28 @@ def looks_like(root: Path) -> bool:
     return (root / "rgb.txt").is_file() and (root / "depth.txt").is_file()
 
 
-def tum_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str, tuple[float, ...] | None]:
-    """Intrinsics, their source and distortion: from ``intrinsics.json`` (optional key
-    ``distortion``: k1 k2 p1 p2 k3), else the TUM calibration named by the folder, else the ROS
-    default."""
+def tum_intrinsics(root: Path, report: DatasetReport
+                   ) -> tuple[Intrinsics, str, tuple[float, ...] | None, DepthRegistration | None]:
+    """Intrinsics, their source, distortion and depth registration: from ``intrinsics.json``
+    (optional keys ``distortion``: k1 k2 p1 p2 k3, and ``depth_camera``: an unregistered depth
+    stream's camera, slam.io.registration), else the TUM calibration named by the folder, else the
+    ROS default."""
     custom = root / "intrinsics.json"
     if custom.is_file():
         intrinsics, extra = read_intrinsics_json(custom)
-        return intrinsics, str(custom), _distortion(extra.get("distortion"), custom)
-    return _named_intrinsics(root, report)
-
-
-def _tum_depth_registration(root: Path, intrinsics: Intrinsics) -> DepthRegistration | None:
-    """``intrinsics.json``'s optional ``depth_camera`` (an unregistered depth stream's camera)."""
-    custom = root / "intrinsics.json"
-    if not custom.is_file():
-        return None
-    _, extra = read_intrinsics_json(custom)
-    return depth_registration(extra.get("depth_camera"), intrinsics, custom)
-
-
-def _named_intrinsics(root: Path, report: DatasetReport) -> tuple[Intrinsics, str, tuple[float, ...] | None]:
+        return (intrinsics, str(custom), _distortion(extra.get("distortion"), custom),
+                depth_registration(extra.get("depth_camera"), intrinsics, custom))
     name = root.resolve().name.lower()
     for key, intrinsics in TUM_INTRINSICS.items():
         long_key = "freiburg" + key[2]
         if key in name or long_key in name:
             source = f"TUM {key} calibration (from the folder name {root.resolve().name!r})"
-            return intrinsics, source, TUM_DISTORTION[key]
+            return intrinsics, source, TUM_DISTORTION[key], None
     report.warn(
         f"no intrinsics.json and the folder name {root.resolve().name!r} names no TUM sensor "
         f"(fr1/fr2/fr3): using the ROS default 525/525/319.5/239.5; write intrinsics.json to fix"
     )
-    return ROS_DEFAULT_INTRINSICS, "ROS default (fallback)", None
+    return ROS_DEFAULT_INTRINSICS, "ROS default (fallback)", None, None
 
 
 def _distortion(value: object, path: Path) -> tuple[float, ...] | None:
@@ -138,8 +128,7 @@ def open_tum(root: Path, config: DatasetConfig) -> RGBDDataset:
 
     gt_path = root / "groundtruth.txt"
     ground_truth = read_optional_tum_ground_truth(gt_path)
-    intrinsics, source, distortion = tum_intrinsics(root, report)
-    registration = _tum_depth_registration(root, intrinsics)
+    intrinsics, source, distortion, registration = tum_intrinsics(root, report)
     return RGBDDataset(
         name=root.resolve().name,
         layout="tum",

@@ -26,10 +26,11 @@ import open3d as o3d
 
 from slam.errors import SlamError
 from slam.io.atomic import atomic_write_text
+from slam.io.registration import DepthRegistration
 from slam.io.writers import write_dataset
 from slam.synth.noise import KinectNoise, NoiseBank, colour_noise
 from slam.synth.scenes import Scene, build_scene
-from slam.synth.sensor import DepthRegistration, SensorModel, get_sensor
+from slam.synth.sensor import SensorModel, get_sensor
 from slam.io.trajectory import interpolate_poses
 from slam.types import Frame, Intrinsics, Trajectory
 
@@ -250,7 +251,8 @@ class SensorRenderer:
             noisy = self.depth.noisy_depth(measured, hit_depth, rng)
             rgb = self.colour.noisy_colour(rgb, rng)
         if self._register is not None:
-            clean, noisy = self._register(clean), self._register(noisy)
+            # a driver's registration: its holes are kept (the reader's gap filling is the reader's)
+            clean, noisy = self._register.apply(clean, fill=False), self._register.apply(noisy, fill=False)
         return RenderedView(rgb, clean, noisy)
 
     def render_sequence(self, walk: Trajectory, times: np.ndarray, seed: int) -> Iterator[RenderedView]:

@@ -209,38 +209,3 @@ def get_sensor(sensor: str | SensorModel) -> SensorModel:
         return SENSORS[sensor]
     except KeyError:
         raise SlamError(f"unknown sensor {sensor!r}; choose one of: {', '.join(SENSORS)}") from None
-
-
-class DepthRegistration:
-    """A driver's depth-to-colour registration: forward z-buffered reprojection.
-
-    Every valid depth pixel is back-projected with the depth camera's intrinsics, moved by
-    ``T_color_depth`` (the extrinsic the driver believes), projected into the colour camera and
-    rounded to the nearest pixel; where several land on one pixel the nearest wins, pixels
-    nothing lands on are holes (0). Output: HxW float32 z-depth in the colour camera, metres.
-    """
-
-    def __init__(self, depth: Intrinsics, colour: Intrinsics, T_color_depth: np.ndarray) -> None:
-        self.depth, self.colour = depth, colour
-        T = np.asarray(T_color_depth, dtype=np.float64)
-        v, u = np.mgrid[0 : depth.height, 0 : depth.width]
-        rays = np.stack([(u - depth.cx) / depth.fx, (v - depth.cy) / depth.fy, np.ones(u.shape)], -1).reshape(-1, 3)
-        # p_color = z * (R @ ray) + t: the rotated rays are the same for every frame
-        self._rays = (rays @ T[:3, :3].T).astype(np.float32)
-        self._t = T[:3, 3].astype(np.float32)
-
-    def __call__(self, depth: np.ndarray) -> np.ndarray:
-        k = self.colour
-        z = depth.reshape(-1)
-        valid = np.flatnonzero(z > 0)
-        p = z[valid, None] * self._rays[valid] + self._t
-        front = p[:, 2] > 1e-3
-        p = p[front]
-        u = np.rint(k.fx * p[:, 0] / p[:, 2] + k.cx)
-        v = np.rint(k.fy * p[:, 1] / p[:, 2] + k.cy)
-        inside = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
-        index = v[inside].astype(np.int64) * k.width + u[inside].astype(np.int64)
-        out = np.full(k.width * k.height, np.inf, np.float32)
-        np.minimum.at(out, index, p[inside, 2])  # z-buffer: the nearest point per pixel
-        out[np.isinf(out)] = 0.0
-        return out.reshape(k.height, k.width)
