@@ -157,6 +157,19 @@ class TrackingConfig(_Closed):
     )
     min_valid_depth: float = Field(0.05, ge=0, le=1, description="frames with less valid depth (fraction of pixels) are not fused")
     max_lost_frames: int = Field(5, ge=0, description="consecutive failed frames before a new segment starts")
+    relocalise: bool = Field(
+        True,
+        description="a frame the tracker cannot place is registered against the last frame it placed "
+                    "with loop verification's pipeline (RootSIFT, ASIFT, PnP, ICP and the verify gates; "
+                    "slam.frontend.relocalise) before it is called lost: sparse or dropped frames, "
+                    "low texture. Costs about 0.4 s a failed frame at 640x480. Measured on "
+                    "tum_fr3_cabinet_keyframes: see benchmarks/README.md, session 21",
+    )
+    relocalise_scale: float = Field(
+        1.0, gt=0, le=1,
+        description="image scale of the relocalisation (1: the input's; on the cabinet's 640x480 "
+                    "frames 34 of 57 consecutive pairs register at 1, 22 at 0.5)",
+    )
     reference_max_gap: int = Field(
         10, ge=1,
         description="frames are tracked against a raycast of the tracking model taken at the "

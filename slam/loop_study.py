@@ -104,7 +104,7 @@ def study_loops(dataset: RGBDDataset, config: SlamConfig, modes: list[str], out_
         keyframes = keyframes_from_poses(dataset, dataset.frame_poses, config.tracking, progress)
     else:
         keyframes = track_dataset(dataset, config.tracking, progress=progress,
-                                  prefetch=config.dataset.prefetch).keyframes
+                                  prefetch=config.dataset.prefetch, verify_config=config.verify).keyframes
     if len(keyframes) < 3:
         raise SlamError(f"only {len(keyframes)} keyframes: too few to look for loops")
     gt_poses = np.array([dataset.frame_poses[kf.frame_index] for kf in keyframes])

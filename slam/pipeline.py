@@ -198,7 +198,7 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
     if len(dataset) < 2:
         raise SlamError(f"{dataset.root}: {len(dataset)} frame(s) selected; tracking needs at least 2")
     tracking = track_dataset(dataset, config.tracking, progress=progress, prefetch=config.dataset.prefetch,
-                             on_keyframe=None if features is None else features.submit)
+                             on_keyframe=None if features is None else features.submit, verify_config=config.verify)
     timings["tracking"] = tracking.seconds
     log.info(
         "tracked %d frames in %.1f s (%.1f frames/s): %d keyframes, %d references, %d segment(s), "

@@ -217,7 +217,8 @@ def test_a_single_wall_without_a_feature_guess_is_reported_lost():
 
     prepare(SlamConfig())
     clip = WallClip(n=12)
-    out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, features=0))
+    # The dense step alone (no relocalisation, which registers by features: below).
+    out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, features=0, relocalise=False))
     # Nothing can tell the slide: the frames are lost, not slid along the wall. (One frame in
     # this clip is accepted after the model is raycast at the prediction: the cast's edge gives
     # it normals the wall has not; every accepted pose is checked against the truth.)
@@ -226,6 +227,13 @@ def test_a_single_wall_without_a_feature_guess_is_reported_lost():
     for k, status in enumerate(out.statuses):
         if status == "dense_only":
             assert np.linalg.norm(out.frame_poses[k][:3, 3] - clip.poses[k][:3, 3]) < 0.05
+    # Relocalisation places them by the wall's texture instead, through the verifier. Known
+    # weakness, measured: its coloured ICP slides 1.9 cm off the PnP pose at the first frame
+    # (a 1 cm step; depth cannot pin it and the 160x120 texture barely does), 4.4 cm at the last.
+    out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, features=0))
+    assert out.lost_frames == 0 and out.counts.get("relocalised") == len(clip) - 1, out.counts
+    errors = np.linalg.norm(out.frame_poses[:, :3, 3] - clip.poses[:, :3, 3], axis=1)
+    assert errors.max() < 0.05, errors
 
 
 def test_degenerate_directions_of_a_plane_and_of_a_corner():
@@ -349,3 +357,28 @@ def test_a_dense_step_that_leaves_the_guess_on_a_degenerate_frame_can_be_refused
         error[name] = float(np.linalg.norm(out.frame_poses[10][:3, 3] - clip.poses[10][:3, 3]))
     assert status["off"] == "degenerate" and error["off"] > 0.04, (status, error)
     assert status["reprojection"] == "features" and error["reprojection"] < 0.01, (status, error)
+
+
+def test_frames_the_tracker_cannot_place_are_relocalised(data_dir):
+    # tum_fr3_cabinet_keyframes: 0.7 s apart, 17-20 cm and 6-10 degrees between frames, a
+    # low-texture cabinet. Neither the flow nor SIFT finds a guess on most of them, and the dense
+    # step, started from the damped velocity, stays near it (12-18 cm off on frames 3-6).
+    ds = open_dataset(data_dir / "tum_fr3_cabinet_keyframes", DatasetConfig(last=6))
+    on = track_dataset(ds, TrackingConfig())
+    off = track_dataset(ds, TrackingConfig(relocalise=False))
+
+    def step_error(out, k):  # from frame k - 1 to k, against the ground truth (m, deg)
+        T = np.linalg.inv(out.frame_poses[k - 1]) @ out.frame_poses[k]
+        D = np.linalg.inv(np.linalg.inv(ds.frame_poses[k - 1]) @ ds.frame_poses[k]) @ T
+        return np.linalg.norm(D[:3, 3]), np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+
+    relocalised = [k for k, s in enumerate(on.statuses) if s == "relocalised"]
+    assert len(relocalised) >= 3, on.statuses  # measured: frames 2, 3, 5, 6
+    for k in relocalised:
+        if on.statuses[k - 1] not in ("lost", "new_segment"):
+            translation, rotation = step_error(on, k)
+            assert translation < 0.02 and rotation < 1.5, (k, translation, rotation)  # 0.6-1.0 cm, 0.3-0.7 deg
+    # Without it the same frames are lost, or placed far off.
+    for k in relocalised:
+        assert off.statuses[k] in ("lost", "new_segment") or step_error(off, k)[0] > 0.05, (k, off.statuses)
+    assert _ate(on, ds).rmse < 0.5 * _ate(off, ds).rmse, (_ate(on, ds).rmse, _ate(off, ds).rmse)

@@ -19,9 +19,14 @@ Per frame (online):
    (status "degenerate": the solution remapping of Zhang & Singh, ICRA 2016). Without a
    guess such a frame is *lost*, never silently slid along the wall;
 4. a plausibility check: enough fitness, motion within what the frame rate allows, and dense
-   refinement agreeing with the feature guess; otherwise the feature guess alone is taken,
-   and when neither holds, tracking is *lost*: the step is never chained as identity; a new
-   segment starts (its own model) and the break is recorded for the pose graph.
+   refinement agreeing with the feature guess; otherwise the feature guess alone is taken;
+5. relocalisation (``relocalise``): where there is no feature guess, or nothing plausible at
+   all, the frame is registered against the last placed frame through loop verification's
+   pipeline and gates (:mod:`slam.frontend.relocalise`: ASIFT reaches the wide jumps of sparse
+   frames), first, since a dense step with no guess to agree with often stays near the
+   prediction. When that fails too, tracking is *lost*: the step is never chained as
+   identity; after ``max_lost_frames`` a new segment starts (its own model) and the break is
+   recorded for the pose graph.
 
 Keyframes are taken by motion (translation / rotation since the last keyframe) or after a
 maximum number of frames; each keeps a downscaled copy of its images for loop closure.
@@ -43,7 +48,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-from slam.config import TrackingConfig
+from slam.config import TrackingConfig, VerifyConfig
 from slam.frontend.tracking_model import (  # noqa: F401  (the weak-direction helpers are part of this API)
     CastReference,
     ModelRenewals,
@@ -65,7 +70,9 @@ class TrackStep:
     status: "first" (first frame), "dense" (feature guess + dense refinement accepted),
     "features" (dense rejected, feature guess kept), "dense_only" (no feature guess, dense
     accepted), "degenerate" (dense refinement ill-conditioned: its weak directions taken from the
-    feature guess), "lost" (nothing plausible: the pose is only a prediction, the frame is not
+    feature guess), "relocalised" (the tracker found nothing plausible, but the frame registers
+    against the last placed frame through loop verification's pipeline: :mod:`slam.frontend.relocalise`),
+    "lost" (nothing plausible: the pose is only a prediction, the frame is not
     fused, and the next frame is tracked against the same model), or "new_segment" (lost for
     more than ``max_lost_frames``: a new segment with its own model starts here), or
     "no_depth" (too little valid depth: localised by features only, not fused, not a keyframe).
@@ -156,10 +163,18 @@ class Tracker:
     """Online RGB-D tracker; call :meth:`track` with every frame in order."""
 
     # Statuses whose pose is a measurement of this frame: such a frame may renew the reference.
-    _MEASURED = ("dense", "dense_only", "features", "degenerate")
+    _MEASURED = ("dense", "dense_only", "features", "degenerate", "relocalised")
 
-    def __init__(self, intrinsics: Intrinsics, config: TrackingConfig, rate_hz: float) -> None:
+    def __init__(self, intrinsics: Intrinsics, config: TrackingConfig, rate_hz: float,
+                 verify_config: Optional[VerifyConfig] = None) -> None:
+        """``verify_config``: the gates of relocalisation (``config.relocalise``), the loop
+        verifier's (default: VerifyConfig's defaults)."""
         self.config = config
+        self._relocaliser = None
+        if config.relocalise:
+            from slam.frontend.relocalise import Relocaliser  # here: slam.frontend.verify imports this module
+
+            self._relocaliser = Relocaliser(intrinsics, config.relocalise_scale, verify_config or VerifyConfig())
         self.full_intrinsics = intrinsics
         self.intrinsics = intrinsics.scaled(config.scale) if config.scale != 1 else intrinsics
         self.keyframe_intrinsics = (
@@ -234,7 +249,9 @@ class Tracker:
         self._catch_up()
         if step.status in self._MEASURED:
             self._since_reference += 1
-            if keyframe is not None or self._since_reference >= self.config.reference_max_gap:
+            # A relocalised frame is where the reference failed: the next frames track against it.
+            if (keyframe is not None or self._since_reference >= self.config.reference_max_gap
+                    or step.status == "relocalised"):
                 self._renew_reference(step.pose)
         return step
 
@@ -325,6 +342,8 @@ class Tracker:
         self._previous_pose = pose.copy()
         self._previous_timestamp = frame.timestamp
         self._velocity = motion
+        if self._relocaliser is not None:
+            self._relocaliser.remember(frame, pose)
 
     def _track_step(self, frame: Frame, features: Optional[_FeatureFrame]) -> TrackStep:
         cfg = self.config
@@ -354,7 +373,15 @@ class Tracker:
         pose, status = None, "lost"
         log.debug("frame %d: fitness %.2f, %d feature inliers, guess %s", frame.index, fitness, inliers,
                   guess is not None)
-        if dense_pose is not None and fitness >= cfg.min_fitness:
+        relocalise = self._relocaliser is not None
+        if guess is None and relocalise:
+            # No feature guess, so nothing to check the dense step against: a jump too wide for
+            # the flow and SIFT, where the dense step, started from the damped velocity, often
+            # stays near it (on tum_fr3_cabinet_keyframes such steps were 12-29 cm off, each as
+            # wrong as the motion was long). Registration through the verifier's gates first.
+            relocalise = False
+            pose, status, inliers = self._relocalised(frame, dt, inliers)
+        if pose is None and dense_pose is not None and fitness >= cfg.min_fitness:
             candidate, kind = dense_pose, ("dense" if guess is not None else "dense_only")
             if self._weak is not None:
                 # The reference pins some directions only weakly (the dense step may slide
@@ -384,12 +411,24 @@ class Tracker:
                 pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
+        if pose is None and relocalise:
+            pose, status, inliers = self._relocalised(frame, dt, inliers)
         if pose is None:
             return self._lost_step(frame, features, dt, fitness, inliers)
-        self._lost = 0
         motion = np.linalg.inv(self._previous_pose) @ pose
-        self._remember(frame, features, pose, motion)
+        # Relocalised after lost frames, the motion spans several frame times: no velocity to go on.
+        self._remember(frame, features, pose, np.eye(4) if status == "relocalised" and self._lost else motion)
+        self._lost = 0
         return TrackStep(frame.index, pose, status, self.segment, fitness, inliers)
+
+    def _relocalised(self, frame: Frame, dt: float, inliers: int) -> tuple[Optional[np.ndarray], str, int]:
+        """(pose, "relocalised", its PnP inliers) where the frame registers against the last placed
+        one and the motion is plausible, else (None, "lost", ``inliers``)."""
+        placed = self._relocaliser.register(frame)
+        if placed is None or not self._plausible(placed[0], dt):
+            return None, "lost", inliers
+        pose, edge = placed
+        return pose, "relocalised", int(edge.stats.get("inliers", 0))
 
     def _dense(self, frame: Frame, base: np.ndarray) -> tuple[float, Optional[np.ndarray]]:
         """Dense refinement of ``base`` (T_world_cam) against the reference: (fitness, pose)."""
@@ -659,7 +698,8 @@ def keyframe_information(source: Keyframe, target: Keyframe, T_target_source: np
 
 
 def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefetch: int = 8,
-                  on_keyframe: Optional[Callable[[Keyframe], None]] = None) -> TrackingOutput:
+                  on_keyframe: Optional[Callable[[Keyframe], None]] = None,
+                  verify_config: Optional[VerifyConfig] = None) -> TrackingOutput:
     """Track every frame of ``dataset`` (the RGBDDataset contract) and link its keyframes,
     with ``prefetch`` frames decoded ahead on a second thread (0: none); ``on_keyframe`` is
     called with every new keyframe as it is made."""
@@ -668,7 +708,7 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefe
     from tqdm import tqdm
 
     start = time.perf_counter()
-    tracker = Tracker(dataset.intrinsics, config, dataset.rate_hz)
+    tracker = Tracker(dataset.intrinsics, config, dataset.rate_hz, verify_config)
     n = len(dataset)
     poses = np.zeros((n, 4, 4))
     statuses: list[str] = []

@@ -113,7 +113,7 @@ class Verifier:
     are computed by one thread while any other that needs them waits, and the time is charged once.
     """
 
-    keyframes: list[Keyframe]
+    keyframes: Union[list[Keyframe], dict[int, Keyframe]]  # indexed by a candidate's i and j
     config: VerifyConfig
     local_features: Optional[dict[int, tuple[np.ndarray, np.ndarray]]] = None
     _features: dict[tuple[str, int], _Features] = field(default_factory=dict)
@@ -299,6 +299,14 @@ class Verifier:
         self.local_features = None
         self.take_background()
         self._precomputed.clear()
+
+    def forget(self, keyframe_id: int) -> None:
+        """Drop one keyframe's features and images (one a relocaliser no longer registers
+        against); its outcomes and times stay."""
+        with self._lock:
+            for key in [key for key in self._features if key[1] == keyframe_id]:
+                del self._features[key]
+            self._images.pop(keyframe_id, None)
 
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
