@@ -165,6 +165,13 @@ class TrackingConfig(_Closed):
                     "low texture. Costs about 0.4 s a failed frame at 640x480. Measured on "
                     "tum_fr3_cabinet_keyframes: see benchmarks/README.md, session 21",
     )
+    relocalise_max_gap: int = Field(
+        2, ge=1,
+        description="relocalisation is tried on the frames at most this many after the last placed one "
+                    "(then they are lost without trying): on the cabinet's keyframes consecutive frames "
+                    "register 34 times in 57, frames two apart 9 in 56, and every one placed in a run was "
+                    "one frame after the last; each try costs the frame's features",
+    )
     relocalise_scale: float = Field(
         1.0, gt=0, le=1,
         description="image scale of the relocalisation (1: the input's; on the cabinet's 640x480 "

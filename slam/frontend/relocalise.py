@@ -39,8 +39,9 @@ class Relocaliser:
     long stretch of failed frames reuses the remembered frame's features and memory stays flat.
     """
 
-    def __init__(self, intrinsics: Intrinsics, scale: float, config: VerifyConfig) -> None:
+    def __init__(self, intrinsics: Intrinsics, scale: float, config: VerifyConfig, max_gap: int = 2) -> None:
         self.intrinsics = intrinsics.scaled(scale) if scale != 1 else intrinsics
+        self.max_gap = max_gap
         self._verifier = Verifier({}, config)  # keyframes by frame index
         self._last: Optional[tuple[Frame, np.ndarray]] = None  # the frame last placed, and its pose
         self.attempts = 0
@@ -58,11 +59,12 @@ class Relocaliser:
 
     def register(self, frame: Frame) -> Optional[tuple[np.ndarray, LoopEdge]]:
         """The pose (T_world_cam) of ``frame`` and the verified edge from the remembered frame,
-        or None where there is nothing to register against or the pair fails a gate."""
+        or None where there is nothing to register against, it lies more than ``max_gap`` frames
+        back, or the pair fails a gate."""
         if self._last is None:
             return None
         last_frame, last_pose = self._last
-        if last_frame.index >= frame.index:
+        if not 0 < frame.index - last_frame.index <= self.max_gap:
             return None
         self.attempts += 1
         verifier = self._verifier
