@@ -172,6 +172,13 @@ class TrackingConfig(_Closed):
                     "register 34 times in 57, frames two apart 9 in 56, and every one placed in a run was "
                     "one frame after the last; each try costs the frame's features",
     )
+    relocalise_icp_iterations: list[int] = Field(
+        [9], min_length=1,
+        description="the relocalisation's dense ICP iterations per pyramid level, coarsest first (the "
+                    "verifier's own icp_iterations is [6, 3]): one level, because Open3D's hybrid odometry "
+                    "over an image pyramid is not repeatable (measured: the same call on freshly made images "
+                    "gives one of two results ~1e-9 apart, which the tracking then grows), at one level it is",
+    )
     relocalise_scale: float = Field(
         1.0, gt=0, le=1,
         description="image scale of the relocalisation (1: the input's; on the cabinet's 640x480 "

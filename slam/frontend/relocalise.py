@@ -15,6 +15,12 @@ Measured on tum_fr3_cabinet_keyframes (57 consecutive pairs, ground truth): at 6
 pass, 26 of them through ASIFT, 29 within 3 cm; at 320x240 only 22 pass. A registration costs
 about 0.4 s there (features 0.3 s a frame, the pair 0.1 s), paid only by frames the tracker
 could not place.
+
+Repeatability: the tracking must give the same trajectory run after run, so the verifier's dense
+ICP runs here at one pyramid level (``relocalise_icp_iterations``): Open3D's hybrid odometry over
+a pyramid returned one of two results ~1e-9 apart for the same inputs (2 distinct in 100 calls on
+freshly made images; one level: 1), and the tracker grows such a difference frame by frame.
+OpenCV and BLAS run on one thread here for the same reason.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import cv2
 import numpy as np
 
 from slam.config import VerifyConfig
-from slam.frontend.verify import Verifier
+from slam.frontend.verify import Verifier, one_library_thread_each
 from slam.types import Frame, Intrinsics, Keyframe, LoopCandidate, LoopEdge
 
 log = logging.getLogger(__name__)
@@ -39,9 +45,12 @@ class Relocaliser:
     long stretch of failed frames reuses the remembered frame's features and memory stays flat.
     """
 
-    def __init__(self, intrinsics: Intrinsics, scale: float, config: VerifyConfig, max_gap: int = 2) -> None:
+    def __init__(self, intrinsics: Intrinsics, scale: float, config: VerifyConfig, max_gap: int = 2,
+                 icp_iterations: Optional[list[int]] = None) -> None:
         self.intrinsics = intrinsics.scaled(scale) if scale != 1 else intrinsics
         self.max_gap = max_gap
+        if icp_iterations is not None:
+            config = config.model_copy(update={"icp_iterations": list(icp_iterations)})
         self._verifier = Verifier({}, config)  # keyframes by frame index
         self._last: Optional[tuple[Frame, np.ndarray]] = None  # the frame last placed, and its pose
         self.attempts = 0
@@ -74,7 +83,10 @@ class Relocaliser:
         for f, pose in ((last_frame, last_pose), (frame, np.eye(4))):
             if f.index not in verifier.keyframes:
                 verifier.keyframes[f.index] = self._keyframe(f, pose)
-        result = verifier.verify(LoopCandidate(last_frame.index, frame.index, 1.0, {"why": "relocalisation"}))
+        # OpenCV and BLAS on one thread: with the keyframe features' worker calling them at the
+        # same time their thread pools made the matches (and so the trajectory) vary from run to run.
+        with one_library_thread_each():
+            result = verifier.verify(LoopCandidate(last_frame.index, frame.index, 1.0, {"why": "relocalisation"}))
         if not isinstance(result, LoopEdge):
             log.info("frame %d: relocalisation against frame %d failed (%s)", frame.index, last_frame.index,
                      result.reason)

@@ -175,7 +175,7 @@ class Tracker:
             from slam.frontend.relocalise import Relocaliser  # here: slam.frontend.verify imports this module
 
             self._relocaliser = Relocaliser(intrinsics, config.relocalise_scale, verify_config or VerifyConfig(),
-                                            config.relocalise_max_gap)
+                                            config.relocalise_max_gap, config.relocalise_icp_iterations)
         self.full_intrinsics = intrinsics
         self.intrinsics = intrinsics.scaled(config.scale) if config.scale != 1 else intrinsics
         self.keyframe_intrinsics = (
