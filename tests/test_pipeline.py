@@ -177,8 +177,9 @@ def test_sparse_real_keyframes_of_fr3_cabinet(data_dir, tmp_path):
     statuses = metrics["tracking"]["statuses"]
     assert sum(statuses.values()) == 58
     assert metrics["tracking"]["lost_frames"] == statuses.get("lost", 0) + statuses.get("new_segment", 0)
-    # and beat a camera that never moves (ATE 1.28 m): today by a quarter (0.96 m), with most
-    # frames reported lost, so this bound is loose on purpose; it fails a tracker gone astray.
+    # and beat a camera that never moves (ATE 1.28 m): today by a quarter (0.94 m, 10 frames
+    # relocalised and 33 reported lost), so this bound is loose on purpose; it fails a tracker
+    # gone astray.
     still = Trajectory(ds.timestamps, np.tile(np.eye(4), (len(ds), 1, 1)))
     gt = Trajectory(ds.timestamps, ds.frame_poses)
     assert metrics["ate"]["rmse"] < 0.85 * absolute_trajectory_error(still, gt).stats.rmse

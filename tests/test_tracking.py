@@ -228,8 +228,8 @@ def test_a_single_wall_without_a_feature_guess_is_reported_lost():
         if status == "dense_only":
             assert np.linalg.norm(out.frame_poses[k][:3, 3] - clip.poses[k][:3, 3]) < 0.05
     # Relocalisation places them by the wall's texture instead, through the verifier. Known
-    # weakness, measured: its coloured ICP slides 1.9 cm off the PnP pose at the first frame
-    # (a 1 cm step; depth cannot pin it and the 160x120 texture barely does), 4.4 cm at the last.
+    # weakness, measured: its coloured ICP slides along the wall (depth cannot pin it and the
+    # 160x120 texture barely does), 0.2-0.6 cm a 1 cm step, 3.0 cm off by the last frame.
     out = track_dataset(clip, TrackingConfig(scale=1.0, keyframe_scale=1.0, features=0))
     assert out.lost_frames == 0 and out.counts.get("relocalised") == len(clip) - 1, out.counts
     errors = np.linalg.norm(out.frame_poses[:, :3, 3] - clip.poses[:, :3, 3], axis=1)
@@ -377,7 +377,7 @@ def test_frames_the_tracker_cannot_place_are_relocalised(data_dir):
     for k in relocalised:
         if on.statuses[k - 1] not in ("lost", "new_segment"):
             translation, rotation = step_error(on, k)
-            assert translation < 0.02 and rotation < 1.5, (k, translation, rotation)  # 0.6-1.0 cm, 0.3-0.7 deg
+            assert translation < 0.02 and rotation < 1.5, (k, translation, rotation)  # 0.5-1.2 cm, 0.4-0.8 deg
     # Without it the same frames are lost, or placed far off.
     for k in relocalised:
         assert off.statuses[k] in ("lost", "new_segment") or step_error(off, k)[0] > 0.05, (k, off.statuses)
