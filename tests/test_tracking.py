@@ -382,3 +382,29 @@ def test_frames_the_tracker_cannot_place_are_relocalised(data_dir):
     for k in relocalised:
         assert off.statuses[k] in ("lost", "new_segment") or step_error(off, k)[0] > 0.05, (k, off.statuses)
     assert _ate(on, ds).rmse < 0.5 * _ate(off, ds).rmse, (_ate(on, ds).rmse, _ate(off, ds).rmse)
+
+
+def test_relocalisation_holds_only_the_frames_it_registers(data_dir):
+    from slam.config import VerifyConfig
+    from slam.frontend.relocalise import Relocaliser
+
+    ds = open_dataset(data_dir / "tum_fr3_cabinet_keyframes", DatasetConfig(last=5))
+    relocaliser = Relocaliser(ds.intrinsics, 1.0, VerifyConfig(), max_gap=2)
+    frames = [ds[k] for k in range(len(ds))]
+    assert relocaliser.register(frames[1]) is None  # nothing remembered yet
+    relocaliser.remember(frames[0], ds.frame_poses[0])
+    assert relocaliser.register(frames[3]) is None and relocaliser.attempts == 0  # 3 frames back: not tried
+    placed = 0
+    for previous, frame in zip(frames[1:], frames[2:]):
+        relocaliser.remember(previous, ds.frame_poses[previous.index])
+        found = relocaliser.register(frame)
+        placed += found is not None
+        if found is not None:  # the pose is the remembered frame's, moved by the verified edge
+            assert np.allclose(found[0], ds.frame_poses[previous.index] @ found[1].T_ij)
+        verifier = relocaliser._verifier
+        # Only the two frames of the last try: memory stays flat along a long failing stretch.
+        assert set(verifier.keyframes) <= {previous.index, frame.index}
+        assert {key[1] for key in verifier._features} <= {previous.index, frame.index}
+        assert set(verifier._images) <= {previous.index, frame.index}
+        assert all(set(key[:2]) <= {previous.index, frame.index} for key in verifier._results)
+    assert relocaliser.attempts == 4 and placed >= 2, (relocaliser.attempts, placed)  # measured: frames 2, 3, 5

@@ -79,7 +79,7 @@ class Relocaliser:
         verifier = self._verifier
         for index in [k for k in verifier.keyframes if k not in (last_frame.index, frame.index)]:
             del verifier.keyframes[index]
-            verifier.forget(index)
+            verifier.forget(index, outcomes=True)
         for f, pose in ((last_frame, last_pose), (frame, np.eye(4))):
             if f.index not in verifier.keyframes:
                 verifier.keyframes[f.index] = self._keyframe(f, pose)
