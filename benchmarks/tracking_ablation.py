@@ -6,12 +6,13 @@ of the tracked trajectory (SE(3)-aligned, as in slam.eval.metrics) and the poses
 the RMSE of the 1-frame rotation error (RPE, degrees), frames/s of tracking, the per-frame
 statuses, the number of keyframes and of segments (restarts after lost tracking).
 
-Default variants: the default config; features=0 (no feature motion guess); method=hybrid;
+Default variants: the default config; features=0,relocalise=false (no feature motion guess, and no
+relocalisation, which registers by features); method=hybrid;
 scale=1.0; voxel_size=0.02; depth_max=3.0. Default dataset: ``$SLAM_APP_DATA/tum_fr1_rpy``
 (``../shared/data/tum_fr1_rpy``).
 
     python benchmarks/tracking_ablation.py
-    python benchmarks/tracking_ablation.py --dataset synth:room:300 --variant "" --variant "features=0"
+    python benchmarks/tracking_ablation.py --dataset synth:room:300 --variant "" --variant "features=0,relocalise=false"
     python benchmarks/tracking_ablation.py --variant "method=hybrid,scale=1.0" --last 99
 
 Prints one table; nothing is asserted.
@@ -27,7 +28,7 @@ from pathlib import Path
 
 from _common import data_dir, format_table, machine_line, parse_synthetic, parse_variant, render_synthetic
 
-DEFAULT_VARIANTS = ["", "features=0", "method=hybrid", "scale=1.0", "voxel_size=0.02", "depth_max=3.0"]
+DEFAULT_VARIANTS = ["", "features=0,relocalise=false", "method=hybrid", "scale=1.0", "voxel_size=0.02", "depth_max=3.0"]
 
 
 def _seed(seed: int) -> None:

@@ -56,10 +56,6 @@ class Relocaliser:
         self.attempts = 0
         self.placed = 0
 
-    @property
-    def last_pose(self) -> Optional[np.ndarray]:
-        return None if self._last is None else self._last[1]
-
     def remember(self, frame: Frame, pose: np.ndarray) -> None:
         """``frame`` was placed at ``pose`` (T_world_cam): later failures register against it.
         Its images are kept as they are (no copy; frames are not written to) and scaled only if
