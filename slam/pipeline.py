@@ -206,6 +206,9 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
         len(tracking.statuses), tracking.seconds, len(tracking.statuses) / max(tracking.seconds, 1e-9),
         len(tracking.keyframes), tracking.references, tracking.segments, tracking.counts,
     )
+    if tracking.relocalisation_tries:
+        log.info("relocalisation: %d frame(s) the tracker could not place registered through the verifier, "
+                 "%d placed", tracking.relocalisation_tries, tracking.counts.get("relocalised", 0))
     if tracking.lost_frames:
         log.warning("%d frame(s) could not be tracked; their poses are predictions", tracking.lost_frames)
     return tracking
@@ -567,7 +570,8 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
                     "rate_hz": dataset.rate_hz},
         "tracking": {"keyframes": len(tracking.keyframes), "references": tracking.references,
                      "segments": tracking.segments,
-                     "statuses": tracking.counts, "lost_frames": tracking.lost_frames},
+                     "statuses": tracking.counts, "lost_frames": tracking.lost_frames,
+                     "relocalisation_tries": getattr(tracking, "relocalisation_tries", 0)},
         "time_s": {**{k: round(v, 3) for k, v in timings.items()}, "total": round(total, 3)},
         # Frames of the sequence per second of each stage, and of the whole run.
         "frames_per_second": {

@@ -374,6 +374,7 @@ def test_frames_the_tracker_cannot_place_are_relocalised(data_dir):
 
     relocalised = [k for k, s in enumerate(on.statuses) if s == "relocalised"]
     assert len(relocalised) >= 3, on.statuses  # measured: frames 2, 3, 5, 6
+    assert on.relocalisation_tries >= len(relocalised) and off.relocalisation_tries == 0
     for k in relocalised:
         if on.statuses[k - 1] not in ("lost", "new_segment"):
             translation, rotation = step_error(on, k)

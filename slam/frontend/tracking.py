@@ -292,6 +292,11 @@ class Tracker:
             o3d.t.geometry.Image(o3c.Tensor(self._rgb)), o3d.t.geometry.Image(o3c.Tensor(depth_mm)),
         )
 
+    @property
+    def relocalisation_tries(self) -> int:
+        """Frames registered through the verifier so far, placed or not."""
+        return 0 if self._relocaliser is None else self._relocaliser.attempts
+
     def close(self) -> None:
         """Let the tracking model's worker go (to the next tracker of this process)."""
         self._due.clear()
@@ -674,6 +679,7 @@ class TrackingOutput:
     segments: int = 1
     seconds: float = 0.0
     references: int = 0  # how often the tracking model was fused and raycast
+    relocalisation_tries: int = 0  # frames registered through the verifier (status "relocalised" where it passed)
 
     @property
     def lost_frames(self) -> int:
@@ -751,4 +757,5 @@ def track_dataset(dataset, config: TrackingConfig, progress: bool = False, prefe
         segments=tracker.segment + 1,
         seconds=time.perf_counter() - start,
         references=tracker.references,
+        relocalisation_tries=tracker.relocalisation_tries,
     )
