@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from slam.config import SlamConfig, TrackingConfig, dump_config
@@ -37,7 +36,7 @@ from slam.eval.loops import (
 )
 from slam.frontend.descriptors import describe_keyframes
 from slam.frontend.loops import LOOP_MODES, DetectionResult, detect_loops
-from slam.frontend.tracking import is_new_keyframe, track_dataset
+from slam.frontend.tracking import images_at, is_new_keyframe, track_dataset
 from slam.io.atomic import atomic_write_text
 from slam.io.base import RGBDDataset
 from slam.types import Keyframe
@@ -76,8 +75,9 @@ def keyframes_from_poses(dataset: RGBDDataset, poses: np.ndarray, config: Tracki
         if last_pose is not None and not is_new_keyframe(last_pose, pose, index - last_index, config):
             continue
         frame = dataset[index]
-        rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-        depth = cv2.resize(frame.depth, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
+        rgb, depth = images_at(frame, k)
+        if rgb is frame.rgb:  # a keyframe keeps its own images
+            rgb, depth = rgb.copy(), depth.copy()
         keyframes.append(Keyframe(len(keyframes), index, frame.timestamp, pose.copy(), rgb, depth, k))
         last_pose, last_index = pose, index
     return keyframes

@@ -571,7 +571,7 @@ def _metrics(dataset: RGBDDataset, tracking: TrackingOutput, graph: PoseGraphRes
         "tracking": {"keyframes": len(tracking.keyframes), "references": tracking.references,
                      "segments": tracking.segments,
                      "statuses": tracking.counts, "lost_frames": tracking.lost_frames,
-                     "relocalisation_tries": getattr(tracking, "relocalisation_tries", 0)},
+                     "relocalisation_tries": tracking.relocalisation_tries},
         "time_s": {**{k: round(v, 3) for k, v in timings.items()}, "total": round(total, 3)},
         # Frames of the sequence per second of each stage, and of the whole run.
         "frames_per_second": {

@@ -28,10 +28,10 @@ from __future__ import annotations
 import logging
 from typing import Optional
 
-import cv2
 import numpy as np
 
 from slam.config import VerifyConfig
+from slam.frontend.tracking import images_at
 from slam.frontend.verify import Verifier, one_library_thread_each
 from slam.types import Frame, Intrinsics, Keyframe, LoopCandidate, LoopEdge
 
@@ -53,8 +53,7 @@ class Relocaliser:
             config = config.model_copy(update={"icp_iterations": list(icp_iterations)})
         self._verifier = Verifier({}, config)  # keyframes by frame index
         self._last: Optional[tuple[Frame, np.ndarray]] = None  # the frame last placed, and its pose
-        self.attempts = 0
-        self.placed = 0
+        self.attempts = 0  # registrations tried (those placed are the tracker's "relocalised" frames)
 
     def remember(self, frame: Frame, pose: np.ndarray) -> None:
         """``frame`` was placed at ``pose`` (T_world_cam): later failures register against it.
@@ -75,7 +74,7 @@ class Relocaliser:
         verifier = self._verifier
         for index in [k for k in verifier.keyframes if k not in (last_frame.index, frame.index)]:
             del verifier.keyframes[index]
-            verifier.forget(index, outcomes=True)
+            verifier.forget(index)
         for f, pose in ((last_frame, last_pose), (frame, np.eye(4))):
             if f.index not in verifier.keyframes:
                 verifier.keyframes[f.index] = self._keyframe(f, pose)
@@ -87,17 +86,12 @@ class Relocaliser:
             log.info("frame %d: relocalisation against frame %d failed (%s)", frame.index, last_frame.index,
                      result.reason)
             return None
-        self.placed += 1
         log.info("frame %d: relocalised against frame %d (%s, %s inliers, ICP RMSE %.1f mm)", frame.index,
                  last_frame.index, result.stats.get("features"), result.stats.get("inliers"),
                  1000 * result.stats.get("rmse", float("nan")))
         return last_pose @ result.T_ij, result
 
     def _keyframe(self, frame: Frame, pose: np.ndarray) -> Keyframe:
-        k = self.intrinsics
-        rgb, depth = frame.rgb, frame.depth
-        if (rgb.shape[1], rgb.shape[0]) != (k.width, k.height):
-            rgb = cv2.resize(rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-            depth = cv2.resize(depth, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
+        rgb, depth = images_at(frame, self.intrinsics)
         return Keyframe(id=frame.index, frame_index=frame.index, timestamp=frame.timestamp, pose=pose,
-                        rgb=rgb, depth=depth, intrinsics=k)
+                        rgb=rgb, depth=depth, intrinsics=self.intrinsics)

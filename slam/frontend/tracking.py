@@ -124,6 +124,16 @@ def is_new_keyframe(last_keyframe_pose: np.ndarray, pose: np.ndarray, frames_sin
     )
 
 
+def images_at(frame: Frame, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's colour and depth at ``intrinsics``' size (area-averaged colour, nearest-neighbour
+    depth: interpolated depth invents surfaces at edges); the frame's own arrays when already so."""
+    size = (intrinsics.width, intrinsics.height)
+    if (frame.rgb.shape[1], frame.rgb.shape[0]) == size:
+        return frame.rgb, frame.depth
+    return (cv2.resize(frame.rgb, size, interpolation=cv2.INTER_AREA),
+            cv2.resize(frame.depth, size, interpolation=cv2.INTER_NEAREST))
+
+
 def backproject(uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (camera frame, metres) of pixels ``uv`` (N, 2) with valid depth.
 
@@ -228,7 +238,7 @@ class Tracker:
     def track(self, frame: Frame) -> TrackStep:
         """Track one frame; returns its pose (T_world_cam), status and, if any, its keyframe."""
         self._count += 1
-        rgb, depth = self._resize(frame)
+        rgb, depth = images_at(frame, self.intrinsics)
         features = self._features(rgb, depth)
         self._anchor_next = None  # a lost frame's followed tracks are not where this one sees them
         if np.count_nonzero(depth) < self.config.min_valid_depth * depth.size:
@@ -257,14 +267,6 @@ class Tracker:
         return step
 
     # -- internals ----------------------------------------------------------------------------
-    def _resize(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
-        k = self.intrinsics
-        if (frame.rgb.shape[1], frame.rgb.shape[0]) == (k.width, k.height):
-            return frame.rgb, frame.depth
-        rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-        depth = cv2.resize(frame.depth, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
-        return rgb, depth
-
     def _features(self, rgb: np.ndarray, depth: np.ndarray) -> Optional[_FeatureFrame]:
         cfg = self.config
         if not cfg.features:
@@ -379,13 +381,11 @@ class Tracker:
         pose, status = None, "lost"
         log.debug("frame %d: fitness %.2f, %d feature inliers, guess %s", frame.index, fitness, inliers,
                   guess is not None)
-        relocalise = self._relocaliser is not None
-        if guess is None and relocalise:
+        if guess is None and self._relocaliser is not None:
             # No feature guess, so nothing to check the dense step against: a jump too wide for
             # the flow and SIFT, where the dense step, started from the damped velocity, often
             # stays near it (on tum_fr3_cabinet_keyframes such steps were 12-29 cm off, each as
             # wrong as the motion was long). Registration through the verifier's gates first.
-            relocalise = False
             pose, status, inliers = self._relocalised(frame, dt, inliers)
         if pose is None and dense_pose is not None and fitness >= cfg.min_fitness:
             candidate, kind = dense_pose, ("dense" if guess is not None else "dense_only")
@@ -417,7 +417,7 @@ class Tracker:
                 pose, status = candidate, kind
         if pose is None and guess is not None and self._plausible(base, dt):
             pose, status = base, "features"
-        if pose is None and relocalise:
+        if pose is None and guess is not None and self._relocaliser is not None:  # (without a guess: tried above)
             pose, status, inliers = self._relocalised(frame, dt, inliers)
         if pose is None:
             return self._lost_step(frame, features, dt, fitness, inliers)
@@ -631,11 +631,9 @@ class Tracker:
         ):
             return None
         k = self.keyframe_intrinsics
-        if (frame.rgb.shape[1], frame.rgb.shape[0]) != (k.width, k.height):
-            rgb = cv2.resize(frame.rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-            depth = cv2.resize(frame.depth, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
-        else:
-            rgb, depth = frame.rgb.copy(), frame.depth.copy()
+        rgb, depth = images_at(frame, k)
+        if rgb is frame.rgb:  # a keyframe keeps its own images
+            rgb, depth = rgb.copy(), depth.copy()
         keyframe = Keyframe(
             id=self._keyframes, frame_index=frame.index, timestamp=frame.timestamp,
             pose=step.pose.copy(), rgb=rgb, depth=depth, intrinsics=k, segment=step.segment,

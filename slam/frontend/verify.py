@@ -300,18 +300,17 @@ class Verifier:
         self.take_background()
         self._precomputed.clear()
 
-    def forget(self, keyframe_id: int, outcomes: bool = False) -> None:
-        """Drop one keyframe's features and images (one a relocaliser no longer registers
-        against), and with ``outcomes`` its pairs' outcomes and times too."""
+    def forget(self, keyframe_id: int) -> None:
+        """Drop everything held for one keyframe (one a relocaliser no longer registers against):
+        its features, images, and its pairs' outcomes and times."""
         with self._lock:
             for key in [key for key in self._features if key[1] == keyframe_id]:
                 del self._features[key]
             self._images.pop(keyframe_id, None)
-            if outcomes:
-                for key in [key for key in self._results if keyframe_id in key[:2]]:
-                    del self._results[key]
-                    self.pair_seconds.pop(key, None)
-                self.feature_seconds.pop(keyframe_id, None)
+            for key in [key for key in self._results if keyframe_id in key[:2]]:
+                del self._results[key]
+                self.pair_seconds.pop(key, None)
+            self.feature_seconds.pop(keyframe_id, None)
 
     # -- steps ----------------------------------------------------------------------------------
     def features(self, keyframe: Keyframe, fallback: bool = False) -> _Features:
