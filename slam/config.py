@@ -162,7 +162,7 @@ class TrackingConfig(_Closed):
         description="a frame the tracker cannot place is registered against the last frame it placed "
                     "with loop verification's pipeline (RootSIFT, ASIFT, PnP, ICP and the verify gates; "
                     "slam.frontend.relocalise) before it is called lost: sparse or dropped frames, "
-                    "low texture. Costs 0.4-0.8 s a try at 640x480 (the features of one or both frames). Measured on "
+                    "low texture. Costs about 20 reference odometry frame times a try at 640x480 (the features of one or both frames). Measured on "
                     "tum_fr3_cabinet_keyframes: see benchmarks/README.md, session 21",
     )
     relocalise_max_gap: int = Field(

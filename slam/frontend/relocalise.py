@@ -13,7 +13,7 @@ finds too few matches, PnP with LO-RANSAC on depth, dense ICP and every verifica
 
 Measured on tum_fr3_cabinet_keyframes (57 consecutive pairs, ground truth): at 640x480, 34 pairs
 pass, 26 of them through ASIFT, 29 within 3 cm; at 320x240 only 22 pass. A registration costs
-0.4-0.8 s there (features 0.3-0.4 s a frame, for one or both frames, and the pair 0.1 s), paid
+about 20 frame times of bare Open3D odometry there (the features of one or both frames, most of it, then the pair), paid
 only by frames the tracker could not place: the cabinet's whole process took 3.0x as long.
 
 Repeatability: the tracking must give the same trajectory run after run, so the verifier's dense
