@@ -534,6 +534,38 @@ def test_a_pair_whose_prior_fits_too_loosely_is_verified_from_its_features(two_p
     assert isinstance(off[1][1], Rejection) and "from the link prior's pose" in off[1][1].reason
 
 
+def test_a_link_prior_with_nothing_near_its_pose_is_refused_not_searched_wider(two_places, monkeypatch):
+    """Where the hybrid ICP finds nothing near the starting pose, a PnP pose is searched again by
+    depth alone at 4x the distance (unregistered cameras leave it a few cm off), but a carried
+    link prior is refused: a wider search from it is how a corridor's slide passed the gates
+    (the demo's false edge of session 23, 10.8 cm off)."""
+    keyframes, truth = two_places
+    calls = []
+    real = Verifier._dense_icp
+
+    def nothing_near_the_start(self, source, target, kf_source, init, hybrid, widen=1.0):
+        calls.append((hybrid, widen))
+        if len(calls) == 1:  # the first hybrid ICP, from the starting pose
+            return None
+        return real(self, source, target, kf_source, init, hybrid, widen)
+
+    monkeypatch.setattr(Verifier, "_dense_icp", nothing_near_the_start)
+    candidate = LoopCandidate(1, 3, 0.8, {"sequences": (0, 1)})
+    from_pnp = Verifier(keyframes, VerifyConfig()).verify(candidate)
+    assert isinstance(from_pnp, LoopEdge) and from_pnp.stats["icp_fallback"], from_pnp
+    assert (False, 4.0) in calls
+    metres, degrees = _off(from_pnp.T_ij, truth[1], truth[3])
+    assert metres < 0.02 and degrees < 1.0
+
+    calls.clear()
+    prior = LoopEdge(0, 2, np.linalg.inv(truth[0]) @ truth[2], np.eye(6), 0.9, {"rmse": 0.002})
+    from_prior = Verifier(keyframes, VerifyConfig()).verify(candidate, prior)
+    assert isinstance(from_prior, Rejection), from_prior
+    assert from_prior.reason == "icp: no correspondences near the link prior's pose"
+    assert calls == [(True, 1.0)] and "icp_fallback" not in from_prior.stats
+    assert from_prior.stats["prior"] == [0, 2]
+
+
 def test_a_loosely_fitting_pair_from_features_seeds_no_link_prior(two_places):
     """link_prior_max_root_rmse_m: a pair verified from its features whose ICP RMSE is above the
     limit is kept as an edge but gives its link no prior, so the link's next pair is verified from

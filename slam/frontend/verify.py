@@ -38,7 +38,9 @@ of keyframes are one place seen twice. Once one pair of a link is verified as ab
 other pairs skip steps 1-4: the dense ICP (5) starts from that edge carried to the pair along the
 tracked poses (:func:`carried_pose`: a few keyframes of odometry at each end, so the drift
 between the two visits cancels), and every gate of 6-8 applies as after PnP; a wrong prior is
-refused by them (a prior 25 cm off fails the free-space test). Such a pair costs its ICPs alone
+refused by them (a prior 25 cm off fails the free-space test), and a carried pose with nothing
+within ``icp_max_distance`` is refused rather than searched again wider, as a PnP pose is (that
+wider search let a corridor's slide through, session 24). Such a pair costs its ICPs alone
 (measured on the rendered office walk: 34 ms against 91 ms a pair from features, features
 not counted), so the same budget reaches far more of a link's pairs.
 Where the odometry between the keyframes is off by more than the ICP can pull in, and the
@@ -428,6 +430,12 @@ class Verifier:
         if source.valid < 100 or target.valid < 100:
             return Rejection(kf_i.id, kf_j.id, "icp: too little depth", stats)
         icp = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=True)
+        if icp is None and "prior" in stats:
+            # Nothing within icp_max_distance of a carried pose: the pair does not overlap, or
+            # the odometry it was carried along is off. A wider search from it is how a
+            # corridor's slide passes the gates (the demo's one false edge, 10.8 cm off, was
+            # the only one of 335 pairs from priors that needed it), so the prior is refused.
+            return Rejection(kf_i.id, kf_j.id, f"icp: no correspondences near the {start} pose", stats)
         if icp is None:
             # No correspondence within icp_max_distance of the PnP pose: with colour and depth
             # from two unregistered cameras the PnP pose can be a few centimetres off. Depth
