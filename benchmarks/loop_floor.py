@@ -50,7 +50,7 @@ def main() -> None:
 
     from slam.compare import _loop_ground_truth
     from slam.pipeline import false_edges, find_loops, odometry_edges, relative_pose_errors, select_for_verification
-    from slam.types import LoopEdge, Trajectory
+    from slam.types import LoopEdge
 
     print(machine_line(), f"commit {commit()}", flush=True)
     out = args.out or Path(tempfile.mkdtemp(prefix="loop_floor-"))
@@ -75,7 +75,7 @@ def main() -> None:
         G = dataset.frame_poses
         frame_of = [kf.frame_index for kf in tracking.keyframes]
         odometry = odometry_edges(tracking, config.pose_graph)
-        gt = Trajectory(dataset.timestamps[dataset.has_ground_truth], G[dataset.has_ground_truth])
+        gt = dataset.ground_truth_trajectory
         sigma_m, sigma_rad = config.verify.edge_sigma_m, np.radians(config.verify.edge_sigma_deg)
         information = np.diag([1 / sigma_rad**2] * 3 + [1 / sigma_m**2] * 3)
         exact_graph = config.pose_graph.model_copy(update={"loop_consistency": "none"})

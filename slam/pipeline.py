@@ -287,10 +287,7 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
     for candidate, result in tried:
         if isinstance(result, LoopEdge):
             edges.append(result)
-            prior, retried = result.stats.get("prior"), result.stats.get("retried_after_prior")
-            why = ("" if prior is None else f"from link prior {prior[0]}-{prior[1]}") if retried is None else \
-                f"from its features, after link prior {retried[0]}-{retried[1]} fit too loosely"
-            report["rows"].append((candidate, "verified", why))
+            report["rows"].append((candidate, "verified", _verified_how(result)))
         else:
             gate = result.reason.split(":")[0]
             rejections[gate] = rejections.get(gate, 0) + 1
@@ -311,6 +308,15 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
              len(edges), len(chosen), rejections, timings["detection"], timings["verification"], wall,
              vcfg.workers)
     return edges, report
+
+
+def _verified_how(edge: LoopEdge) -> str:
+    """What loops.csv says of a verified edge: from its features (""), from a link prior, or
+    from its features after a link prior's fit failed."""
+    prior, retried = edge.stats.get("prior"), edge.stats.get("retried_after_prior")
+    if retried is not None:
+        return f"from its features, after link prior {retried[0]}-{retried[1]} fit too loosely"
+    return "" if prior is None else f"from link prior {prior[0]}-{prior[1]}"
 
 
 def verification_budget(vcfg, tracking_s: float) -> float:

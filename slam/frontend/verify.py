@@ -430,17 +430,15 @@ class Verifier:
         if source.valid < 100 or target.valid < 100:
             return Rejection(kf_i.id, kf_j.id, "icp: too little depth", stats)
         icp = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=True)
-        if icp is None and "prior" in stats:
-            # Nothing within icp_max_distance of a carried pose: the pair does not overlap, or
-            # the odometry it was carried along is off. A wider search from it is how a
-            # corridor's slide passes the gates (the demo's one false edge, 10.8 cm off, was
-            # the only one of 335 pairs from priors that needed it), so the prior is refused.
-            return Rejection(kf_i.id, kf_j.id, f"icp: no correspondences near the {start} pose", stats)
         if icp is None:
             # No correspondence within icp_max_distance of the PnP pose: with colour and depth
             # from two unregistered cameras the PnP pose can be a few centimetres off. Depth
-            # alone at a wider distance brings it in, then hybrid as usual.
-            wide = self._dense_icp(source, target, kf_j, T_ij_pnp, hybrid=False, widen=4.0)
+            # alone at a wider distance brings it in, then hybrid as usual. Not from a carried
+            # pose: nothing near it means no overlap or off odometry, and a wider search from it
+            # is how a corridor's slide passed the gates (the demo's one false edge, 10.8 cm off,
+            # the only one of 335 pairs from priors that took it).
+            wide = None if "prior" in stats else self._dense_icp(source, target, kf_j, T_ij_pnp,
+                                                                 hybrid=False, widen=4.0)
             icp = None if wide is None else self._dense_icp(source, target, kf_j, wide[0], hybrid=True)
             if icp is None:
                 return Rejection(kf_i.id, kf_j.id, f"icp: no correspondences near the {start} pose", stats)
