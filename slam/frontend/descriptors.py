@@ -631,7 +631,11 @@ def fit_centres(local: Sequence[np.ndarray], size: int, samples: int, seed: int,
     if minibatch:
         model = MiniBatchKMeans(n_clusters=size, init="k-means++", n_init=1, batch_size=4096, random_state=seed)
     else:
-        model = KMeans(n_clusters=size, init="k-means++", n_init=1, max_iter=iterations, random_state=seed)
+        # Elkan's triangle-inequality bounds skip most distance computations and give Lloyd's
+        # centres to the bit (one thread; checked on the demo's and tum_fr1_rpy's features) in
+        # three quarters of its time at 64 words (session 25)
+        model = KMeans(n_clusters=size, init="k-means++", n_init=1, max_iter=iterations, random_state=seed,
+                       algorithm="elkan")
     with _one_thread():
         model.fit(data)
     return model.cluster_centers_.astype(np.float32)
