@@ -108,7 +108,8 @@ def compare_modes(dataset: RGBDDataset, config: SlamConfig, modes: list[str], ou
         files["tracking"] = out_dir / "tracking.tum"
         descriptors = None
         if features is not None:
-            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared, features)
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, shared, features,
+                                   modes=modes)
         verifier = new_verifier(tracking.keyframes, config, descriptors, features, tracking)
         gt = _loop_ground_truth(dataset, tracking, config)
 

@@ -173,7 +173,7 @@ def _loops_per_mode(keyframes: list[Keyframe], modes: list[str], config: SlamCon
     """Each mode's verified loop edges on ``keyframes`` (one description, one shared verifier)."""
     from slam.pipeline import describe, find_loops, new_verifier
 
-    descriptors = describe(keyframes, config, cache_dir, progress, {})
+    descriptors = describe(keyframes, config, cache_dir, progress, {}, modes=modes)
     verifier = new_verifier(keyframes, config, descriptors)
     edges = {}
     for mode in modes:

@@ -16,7 +16,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -118,7 +118,8 @@ def run(dataset: RGBDDataset, config: SlamConfig, out_dir: Path, progress: bool 
         files.update(_write_trajectories(out_dir, tracking, tracking.frame_poses, _keyframe_poses(tracking)))
         descriptors = None
         if config.loops.mode != "none":
-            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings, features)
+            descriptors = describe(tracking.keyframes, config, out_dir / "cache", progress, timings, features,
+                                   modes=(config.loops.mode,))
         verifier = new_verifier(tracking.keyframes, config, descriptors, features, tracking)
         result = close_loops_and_map(dataset, tracking, descriptors, verifier, config, out_dir, progress, timings,
                                      last_mode=True)
@@ -215,17 +216,19 @@ def track(dataset: RGBDDataset, config: SlamConfig, progress: bool, timings: dic
 
 
 def describe(keyframes: list, config: SlamConfig, cache_dir: Path, progress: bool, timings: dict,
-             features=None):
+             features=None, modes: Sequence[str] = ()):
     """Global/local descriptors of the keyframes (None below 3 keyframes: nothing to close),
-    with the RootSIFT ``features`` extracted while tracking where given."""
+    with the RootSIFT ``features`` extracted while tracking where given; where ``modes`` (the
+    loop modes to run on them) include ``bow``, its vocabulary is fitted beside the VLAD one."""
     if len(keyframes) < 3:
         return None
     from slam.frontend.descriptors import describe_keyframes
 
     start = time.perf_counter()
     descriptors = describe_keyframes(keyframes, config.descriptors, cache_dir=cache_dir, progress=progress,
-                                     precomputed=features)
-    timings["description"] = time.perf_counter() - start
+                                     precomputed=features, with_bow="bow" in modes)
+    # a BoW fit beside the VLAD one is the bag-of-words detector's cost (find_loops), not the description's
+    timings["description"] = time.perf_counter() - start - descriptors.bow_wait_seconds
     return descriptors
 
 
@@ -259,9 +262,12 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
         return [], report
     from slam.frontend.loops import detect_loops
 
+    # a BoW vocabulary fitted at description time (describe's modes) is still this detector's cost
+    fitted_ahead = descriptors.bow_fit_seconds if config.loops.mode == "bow" and descriptors.has_bow \
+        and config.descriptors.method != "bow" else None
     start = time.perf_counter()
     detection = detect_loops(config.loops.mode, keyframes, descriptors, config.loops)
-    timings["detection"] = time.perf_counter() - start
+    timings["detection"] = time.perf_counter() - start + (fitted_ahead or 0.0)
     report["candidates"] = len(detection.candidates)
     report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology

@@ -564,6 +564,70 @@ def test_bow_vocabulary_is_fitted_on_first_use_with_the_words_an_eager_fit_gives
         assert d.has_bow
 
 
+def test_a_bow_fit_beside_the_vlad_one_gives_the_lazy_fits_words_and_times_itself(vlad_run, tmp_path):
+    # compare / process fit the BoW vocabulary on a second thread while the VLAD one fits when a
+    # bow mode is to run (with_bow); the words, idf and VLAD descriptors are those of the one-
+    # after-the-other fits, and the fit's seconds are kept for the bag-of-words detector's time.
+    keyframes, config = vlad_run["keyframes"], vlad_run["config"]
+    lazy = describe_keyframes(keyframes, config)
+    assert lazy.bow_fit_seconds is None and lazy.bow_wait_seconds == 0.0
+    beside = describe_keyframes(keyframes, config, cache_dir=tmp_path / "cache", with_bow=True)
+    assert beside.has_bow and beside.bow_fit_seconds > 0 and 0.0 <= beside.bow_wait_seconds <= beside.bow_fit_seconds
+    np.testing.assert_array_equal(beside.global_descriptors, lazy.global_descriptors)
+    np.testing.assert_array_equal(beside.vlad.centres, lazy.vlad.centres)
+    np.testing.assert_array_equal(beside.bow.centres, lazy.bow.centres)
+    np.testing.assert_array_equal(beside.bow.idf, lazy.bow.idf)
+    for a, b in zip(beside.words, lazy.words):
+        np.testing.assert_array_equal(a, b)
+    assert lazy.bow_fit_seconds > 0                                   # timed on first use too
+    reloaded = describe_keyframes(keyframes, config, cache_dir=tmp_path / "cache")
+    assert reloaded.has_bow and reloaded.bow_fit_seconds is None      # cached with the words: no fit paid
+
+
+def test_a_bow_fit_beside_that_lacks_features_is_left_to_the_detector(vlad_run, monkeypatch):
+    # Too few features for the BoW vocabulary must not fail the description (the other modes
+    # still run); the detector meets the error on first use, as without with_bow.
+    keyframes, config = vlad_run["keyframes"], vlad_run["config"]
+
+    def too_few(local, cfg):
+        raise SlamError("only 70 local features")
+
+    monkeypatch.setattr(descriptors_module, "_bag_of_words", too_few)
+    d = describe_keyframes(keyframes, config, with_bow=True)
+    assert not d.has_bow and d.bow_fit_seconds is None and d.global_descriptors.shape[0] == len(keyframes)
+    with pytest.raises(SlamError, match="only 70"):
+        d.bow
+    with pytest.raises(SlamError, match="only 70"):           # the bow method needs its words: it fails
+        describe_keyframes(keyframes, config.model_copy(update={"method": "bow"}))
+
+
+def test_the_one_thread_limit_holds_until_the_last_thread_inside_leaves():
+    # threadpoolctl's limit is process-wide: with a plain limit per thread, the first of two
+    # overlapping fits to finish would give the other one the default thread count back.
+    import threading
+
+    controller = descriptors_module._threadpools()
+    if not controller.info():
+        pytest.fail("threadpoolctl sees no BLAS / OpenMP library: numpy's BLAS should be there")
+    default = max(lib["num_threads"] for lib in controller.info())
+    inside, release = threading.Event(), threading.Event()
+
+    def other():
+        with descriptors_module._one_thread():
+            inside.set()
+            release.wait(10)
+
+    worker = threading.Thread(target=other)
+    with descriptors_module._one_thread():
+        worker.start()
+        assert inside.wait(10)
+        assert max(lib["num_threads"] for lib in controller.info()) == 1
+    assert max(lib["num_threads"] for lib in controller.info()) == 1       # the other thread is still inside
+    release.set()
+    worker.join(10)
+    assert max(lib["num_threads"] for lib in controller.info()) == default
+
+
 def test_released_local_features_are_gone_and_the_rest_stays(vlad_run):
     # What close_loops_and_map does for the last mode before fusion, the peak of a long run.
     keyframes, config, cache = vlad_run["keyframes"], vlad_run["config"], vlad_run["cache"]

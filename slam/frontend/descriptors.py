@@ -31,10 +31,13 @@ import functools
 import hashlib
 import json
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -59,12 +62,36 @@ def _threadpools() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def _one_thread():
+_limit_lock = threading.Lock()
+_limit_holders = 0
+_limiter = None
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
     """A context running BLAS / OpenMP on one thread. On this 2-core machine, shared with other
     jobs, the default two threads made the small matrix products of encoding 30x slower and
     the k-means fits 3-7x slower (spinning threads, measured at load 10); one thread is about
-    as fast when the machine is idle."""
-    return _threadpools().limit(limits=1)
+    as fast when the machine is idle.
+
+    The limit is process-wide (threadpoolctl sets the libraries' thread counts), so the context
+    is counted: two Python threads inside it at once (the BoW fit beside the VLAD one,
+    :func:`describe_keyframes`) share one limit, set by the first to enter and lifted by the
+    last to leave; a plain threadpoolctl limit per thread would restore the old count while the
+    other thread still fits."""
+    global _limit_holders, _limiter
+    with _limit_lock:
+        if _limit_holders == 0:
+            _limiter = _threadpools().limit(limits=1)
+        _limit_holders += 1
+    try:
+        yield
+    finally:
+        with _limit_lock:
+            _limit_holders -= 1
+            if _limit_holders == 0:
+                _limiter.restore_original_limits()
+                _limiter = None
 
 
 def _nearest_centre(descriptors: np.ndarray, centres: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -291,7 +318,10 @@ class KeyframeDescriptors:
     pca: the whitening applied to the global descriptors, None if ``pca_dim`` is None;
     bag: (bow, words) once fitted; bow_config: when ``bag`` is not given, the settings they are fitted with on first
     use (the same seeded fit as at description time, so the same words): only the bag-of-words
-    detector and the ``bow`` method need them, and a 1000-word vocabulary costs seconds a run.
+    detector and the ``bow`` method need them, and a 1000-word vocabulary costs seconds a run;
+    bow_fit_seconds: what fitting ``bag`` took (None until it is fitted), a cost of the
+    bag-of-words detector wherever it was paid; bow_wait_seconds: of the description's time,
+    the part spent waiting for a BoW fit run beside it (``with_bow``) once the rest was done.
     """
 
     method: str
@@ -304,6 +334,8 @@ class KeyframeDescriptors:
     pca: Optional[PcaWhitening] = None
     bag: Optional[tuple[BowVocabulary, list[np.ndarray]]] = field(default=None, repr=False)
     bow_config: Optional[DescriptorConfig] = field(default=None, repr=False)
+    bow_fit_seconds: Optional[float] = None
+    bow_wait_seconds: float = 0.0
 
     def __post_init__(self) -> None:
         if self.bag is None and self.bow_config is None:
@@ -345,7 +377,7 @@ class KeyframeDescriptors:
             if self.released:
                 raise SlamError("the local features of these descriptors were released; the BoW vocabulary "
                                 "can no longer be fitted on them")
-            self.bag = _bag_of_words(self.local_descriptors, self.bow_config)
+            self.bag, self.bow_fit_seconds = _timed_bag_of_words(self.local_descriptors, self.bow_config)
         return self.bag
 
 
@@ -400,6 +432,7 @@ def describe_keyframes(
     cache_dir: Path | None = None,
     progress: bool = False,
     precomputed: Optional[KeyframeFeatures] = None,
+    with_bow: bool = False,
 ) -> KeyframeDescriptors:
     """Describe keyframes for loop detection (see the module docstring).
 
@@ -407,7 +440,10 @@ def describe_keyframes(
     identify them; config: the descriptor settings; cache_dir: if given, results are read from
     / written to ``descriptors-<key>.npz`` (and local features to ``features-<key>.npz``)
     there; progress: show tqdm progress bars; precomputed: RootSIFT already extracted while
-    tracking (:class:`KeyframeFeatures`), used where the cache has none.
+    tracking (:class:`KeyframeFeatures`), used where the cache has none; with_bow: fit the BoW
+    vocabulary and words now (for a bag-of-words detector to come), on a second thread beside the
+    VLAD fit, rather than on first use; its own seconds are in ``bow_fit_seconds``, not in the
+    description's time.
 
     Raises SlamError with what to do when there are no keyframes, too few local features to
     fit a vocabulary, a vocabulary file that does not fit the config, or (cnn-gem) no usable
@@ -428,10 +464,21 @@ def describe_keyframes(
 
     start = time.perf_counter()
     keypoints, local = _local_features(keyframes, config, fingerprint, cache_dir, progress, precomputed)
-    vlad = _vlad_vocabulary(local, config)
-    bag = _bag_of_words(local, config) if config.method == "bow" else None
-    described = _Described(keyframes, local, vlad, bag, config, progress)
-    global_descriptors = GLOBAL_METHODS[config.method](described)
+    bag, bow_seconds, waited = None, None, 0.0
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="bow-fit") as pool:
+        # The two k-means fits each run on one BLAS thread (a counted limit: _one_thread) and
+        # release the GIL: side by side they take about the longer one's time on two cores and
+        # give the same centres as one after the other (session 25: the demo's 4.8 s VLAD and
+        # 7.4 s BoW fits). The VLAD encoding overlaps the fit too; the bow method needs its words
+        # first, and cnn-gem's torch is not to share the one-thread limit.
+        bow_fit = pool.submit(_timed_bag_of_words, local, config) if with_bow or config.method == "bow" else None
+        vlad = _vlad_vocabulary(local, config)
+        if bow_fit is not None and config.method != "vlad":
+            bag, bow_seconds, waited = _bag_result(bow_fit, required=config.method == "bow")
+        described = _Described(keyframes, local, vlad, bag, config, progress)
+        global_descriptors = GLOBAL_METHODS[config.method](described)
+        if bow_fit is not None and config.method == "vlad":
+            bag, bow_seconds, waited = _bag_result(bow_fit, required=False)
     pca = _whitening(global_descriptors, config.pca_dim)
     if pca is not None:
         global_descriptors = pca.apply(global_descriptors)
@@ -446,9 +493,16 @@ def describe_keyframes(
         pca=pca,
         bag=bag,
         bow_config=config,
+        bow_fit_seconds=bow_seconds,
+        bow_wait_seconds=waited,
     )
-    log.info("described %d keyframes (%s, D=%d) in %.1f s", len(keyframes), config.method,
-             result.global_descriptors.shape[1], time.perf_counter() - start)
+    if bow_fit is not None and config.method != "bow" and bow_seconds is not None:
+        log.info("described %d keyframes (%s, D=%d) in %.1f s; the BoW vocabulary beside it in %.1f s",
+                 len(keyframes), config.method, result.global_descriptors.shape[1],
+                 time.perf_counter() - start - waited, bow_seconds)
+    else:
+        log.info("described %d keyframes (%s, D=%d) in %.1f s", len(keyframes), config.method,
+                 result.global_descriptors.shape[1], time.perf_counter() - start)
     if cache is not None:
         _save_descriptors(cache, result, config, fingerprint)
     return result
@@ -653,6 +707,27 @@ def _vlad_vocabulary(local: list[np.ndarray], config: DescriptorConfig) -> VladE
         log.info("fitted a %d-word VLAD vocabulary on the keyframes in %.1f s", config.vocabulary_size,
                  time.perf_counter() - start)
     return VladEncoder(vlad_centres, config.intra_normalise, config.power_normalise)
+
+
+def _bag_result(fit, required: bool):
+    """(bag, its fit's seconds, seconds waited for it) of a BoW fit run beside the description.
+    A fit that is not ``required`` (only for a detector to come) and fails for too few features
+    gives (None, None, waited): the detector meets that error on first use, as it would have."""
+    start = time.perf_counter()
+    try:
+        bag, seconds = fit.result()
+    except SlamError:
+        if required:
+            raise
+        bag, seconds = None, None
+    return bag, seconds, (0.0 if required else time.perf_counter() - start)
+
+
+def _timed_bag_of_words(local: list[np.ndarray], config: DescriptorConfig):
+    """(:func:`_bag_of_words`, the seconds it took)."""
+    start = time.perf_counter()
+    bag = _bag_of_words(local, config)
+    return bag, time.perf_counter() - start
 
 
 def _bag_of_words(local: list[np.ndarray], config: DescriptorConfig) -> tuple[BowVocabulary, list[np.ndarray]]:
