@@ -262,12 +262,11 @@ def find_loops(keyframes: list, descriptors, verifier, config: SlamConfig, progr
         return [], report
     from slam.frontend.loops import detect_loops
 
-    # a BoW vocabulary fitted at description time (describe's modes) is still this detector's cost
-    fitted_ahead = descriptors.bow_fit_seconds if config.loops.mode == "bow" and descriptors.has_bow \
-        and config.descriptors.method != "bow" else None
+    # a BoW vocabulary fitted beside the description (describe's modes) is still this detector's cost
+    owed = (descriptors.bow_fit_seconds or 0.0) if config.loops.mode == "bow" else 0.0
     start = time.perf_counter()
     detection = detect_loops(config.loops.mode, keyframes, descriptors, config.loops)
-    timings["detection"] = time.perf_counter() - start + (fitted_ahead or 0.0)
+    timings["detection"] = time.perf_counter() - start + owed
     report["candidates"] = len(detection.candidates)
     report["candidate_list"] = list(detection.candidates)
     report["topology"] = detection.topology

@@ -579,7 +579,7 @@ def test_a_bow_fit_beside_the_vlad_one_gives_the_lazy_fits_words_and_times_itsel
     np.testing.assert_array_equal(beside.bow.idf, lazy.bow.idf)
     for a, b in zip(beside.words, lazy.words):
         np.testing.assert_array_equal(a, b)
-    assert lazy.bow_fit_seconds > 0                                   # timed on first use too
+    assert lazy.bow_fit_seconds is None                               # fitted on first use: nothing owed
     reloaded = describe_keyframes(keyframes, config, cache_dir=tmp_path / "cache")
     assert reloaded.has_bow and reloaded.bow_fit_seconds is None      # cached with the words: no fit paid
 

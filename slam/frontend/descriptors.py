@@ -319,9 +319,10 @@ class KeyframeDescriptors:
     bag: (bow, words) once fitted; bow_config: when ``bag`` is not given, the settings they are fitted with on first
     use (the same seeded fit as at description time, so the same words): only the bag-of-words
     detector and the ``bow`` method need them, and a 1000-word vocabulary costs seconds a run;
-    bow_fit_seconds: what fitting ``bag`` took (None until it is fitted), a cost of the
-    bag-of-words detector wherever it was paid; bow_wait_seconds: of the description's time,
-    the part spent waiting for a BoW fit run beside it (``with_bow``) once the rest was done.
+    bow_fit_seconds: the seconds of a BoW fit run beside the description (``with_bow``), still
+    owed to the bag-of-words detector's time (None when there was none: fitted on first use, in
+    the bow method's description, or read from the cache); bow_wait_seconds: of the
+    description's time, the part spent waiting for that fit once the rest was done.
     """
 
     method: str
@@ -377,7 +378,7 @@ class KeyframeDescriptors:
             if self.released:
                 raise SlamError("the local features of these descriptors were released; the BoW vocabulary "
                                 "can no longer be fitted on them")
-            self.bag, self.bow_fit_seconds = _timed_bag_of_words(self.local_descriptors, self.bow_config)
+            self.bag = _bag_of_words(self.local_descriptors, self.bow_config)
         return self.bag
 
 
@@ -442,8 +443,8 @@ def describe_keyframes(
     there; progress: show tqdm progress bars; precomputed: RootSIFT already extracted while
     tracking (:class:`KeyframeFeatures`), used where the cache has none; with_bow: fit the BoW
     vocabulary and words now (for a bag-of-words detector to come), on a second thread beside the
-    VLAD fit, rather than on first use; its own seconds are in ``bow_fit_seconds``, not in the
-    description's time.
+    VLAD fit, rather than on first use; its seconds are in ``bow_fit_seconds``, the wait for it
+    in ``bow_wait_seconds``.
 
     Raises SlamError with what to do when there are no keyframes, too few local features to
     fit a vocabulary, a vocabulary file that does not fit the config, or (cnn-gem) no usable
@@ -479,6 +480,8 @@ def describe_keyframes(
         global_descriptors = GLOBAL_METHODS[config.method](described)
         if bow_fit is not None and config.method == "vlad":
             bag, bow_seconds, waited = _bag_result(bow_fit, required=False)
+    if config.method == "bow":  # its words are the description's own work
+        bow_seconds = None
     pca = _whitening(global_descriptors, config.pca_dim)
     if pca is not None:
         global_descriptors = pca.apply(global_descriptors)
@@ -496,7 +499,7 @@ def describe_keyframes(
         bow_fit_seconds=bow_seconds,
         bow_wait_seconds=waited,
     )
-    if bow_fit is not None and config.method != "bow" and bow_seconds is not None:
+    if bow_seconds is not None:
         log.info("described %d keyframes (%s, D=%d) in %.1f s; the BoW vocabulary beside it in %.1f s",
                  len(keyframes), config.method, result.global_descriptors.shape[1],
                  time.perf_counter() - start - waited, bow_seconds)
