@@ -601,31 +601,29 @@ def test_a_bow_fit_beside_that_lacks_features_is_left_to_the_detector(vlad_run, 
         describe_keyframes(keyframes, config.model_copy(update={"method": "bow"}))
 
 
-def test_the_one_thread_limit_holds_until_the_last_thread_inside_leaves():
-    # threadpoolctl's limit is process-wide: with a plain limit per thread, the first of two
-    # overlapping fits to finish would give the other one the default thread count back.
-    import threading
+def test_a_bow_fit_beside_runs_on_one_blas_thread_and_leaves_the_callers_limits_as_they_were(vlad_run, monkeypatch):
+    # The BoW fit on the second thread must see one BLAS thread, like the fits before it, and the
+    # caller's thread counts must come back afterwards. OpenMP's count is per thread and OpenBLAS
+    # takes a change only from the thread that made it: a counted limit lifted by the last thread
+    # out left the caller's OpenMP (and BLAS) at 1 for the rest of the process.
+    import sklearn.cluster  # noqa: F401  (sklearn's OpenMP runtime loaded, as in a run)
 
     controller = descriptors_module._threadpools()
-    if not controller.info():
-        pytest.fail("threadpoolctl sees no BLAS / OpenMP library: numpy's BLAS should be there")
-    default = max(lib["num_threads"] for lib in controller.info())
-    inside, release = threading.Event(), threading.Event()
+    counts = lambda: {(lib["user_api"], lib["filepath"]): lib["num_threads"] for lib in controller.info()}
+    before = counts()
+    assert any(api == "blas" for api, _ in before) and max(before.values()) > 1, before
+    seen = {}
+    real = descriptors_module._bag_of_words
 
-    def other():
-        with descriptors_module._one_thread():
-            inside.set()
-            release.wait(10)
+    def recorded(local, config):
+        result = real(local, config)
+        seen.update({key: n for key, n in counts().items() if key[0] == "blas"})
+        return result
 
-    worker = threading.Thread(target=other)
-    with descriptors_module._one_thread():
-        worker.start()
-        assert inside.wait(10)
-        assert max(lib["num_threads"] for lib in controller.info()) == 1
-    assert max(lib["num_threads"] for lib in controller.info()) == 1       # the other thread is still inside
-    release.set()
-    worker.join(10)
-    assert max(lib["num_threads"] for lib in controller.info()) == default
+    monkeypatch.setattr(descriptors_module, "_bag_of_words", recorded)
+    d = describe_keyframes(vlad_run["keyframes"], vlad_run["config"], with_bow=True)
+    assert d.has_bow and seen and set(seen.values()) == {1}
+    assert counts() == before
 
 
 def test_released_local_features_are_gone_and_the_rest_stays(vlad_run):

@@ -31,13 +31,11 @@ import functools
 import hashlib
 import json
 import logging
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -62,36 +60,17 @@ def _threadpools() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-_limit_lock = threading.Lock()
-_limit_holders = 0
-_limiter = None
-
-
-@contextmanager
-def _one_thread() -> Iterator[None]:
+def _one_thread():
     """A context running BLAS / OpenMP on one thread. On this 2-core machine, shared with other
     jobs, the default two threads made the small matrix products of encoding 30x slower and
     the k-means fits 3-7x slower (spinning threads, measured at load 10); one thread is about
     as fast when the machine is idle.
 
-    The limit is process-wide (threadpoolctl sets the libraries' thread counts), so the context
-    is counted: two Python threads inside it at once (the BoW fit beside the VLAD one,
-    :func:`describe_keyframes`) share one limit, set by the first to enter and lifted by the
-    last to leave; a plain threadpoolctl limit per thread would restore the old count while the
-    other thread still fits."""
-    global _limit_holders, _limiter
-    with _limit_lock:
-        if _limit_holders == 0:
-            _limiter = _threadpools().limit(limits=1)
-        _limit_holders += 1
-    try:
-        yield
-    finally:
-        with _limit_lock:
-            _limit_holders -= 1
-            if _limit_holders == 0:
-                _limiter.restore_original_limits()
-                _limiter = None
+    OpenMP's count is each thread's own; BLAS's is process-wide, and OpenBLAS takes a change of
+    it only from the thread that made it (measured: restored from another thread, it stayed at
+    1). So a context opened on a second thread must lie within one the first thread holds, as
+    :func:`describe_keyframes` does around the BoW fit beside the VLAD one."""
+    return _threadpools().limit(limits=1)
 
 
 def _nearest_centre(descriptors: np.ndarray, centres: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -466,21 +445,21 @@ def describe_keyframes(
     start = time.perf_counter()
     keypoints, local = _local_features(keyframes, config, fingerprint, cache_dir, progress, precomputed)
     bag, bow_seconds, waited = None, None, 0.0
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="bow-fit") as pool:
-        # The two k-means fits each run on one BLAS thread (a counted limit: _one_thread) and
-        # release the GIL: side by side they take about the longer one's time on two cores and
-        # give the same centres as one after the other (session 25: the demo's 4.8 s VLAD and
-        # 7.4 s BoW fits). The VLAD encoding overlaps the fit too; the bow method needs its words
-        # first, and cnn-gem's torch is not to share the one-thread limit.
+    # The BoW fit runs on a second thread beside the VLAD fit and encoding: each k-means fit is on
+    # one BLAS thread and releases the GIL, so side by side they take about the longer one's time
+    # on two cores, with the same centres as one after the other (session 25: the demo's 4.8 s
+    # VLAD and 7.4 s BoW fits). This thread holds the one-thread limit until that fit is joined
+    # (see _one_thread); cnn-gem's torch then runs outside it.
+    with _one_thread(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="bow-fit") as pool:
         bow_fit = pool.submit(_timed_bag_of_words, local, config) if with_bow or config.method == "bow" else None
         vlad = _vlad_vocabulary(local, config)
-        if bow_fit is not None and config.method != "vlad":
+        if config.method == "vlad":
+            global_descriptors = GLOBAL_METHODS["vlad"](_Described(keyframes, local, vlad, None, config, progress))
+        if bow_fit is not None:
             bag, bow_seconds, waited = _bag_result(bow_fit, required=config.method == "bow")
-        described = _Described(keyframes, local, vlad, bag, config, progress)
-        global_descriptors = GLOBAL_METHODS[config.method](described)
-        if bow_fit is not None and config.method == "vlad":
-            bag, bow_seconds, waited = _bag_result(bow_fit, required=False)
-    if config.method == "bow":  # its words are the description's own work
+    if config.method != "vlad":
+        global_descriptors = GLOBAL_METHODS[config.method](_Described(keyframes, local, vlad, bag, config, progress))
+    if config.method == "bow":  # its words are the description's own work, nothing owed to the detector
         bow_seconds = None
     pca = _whitening(global_descriptors, config.pca_dim)
     if pca is not None:
