@@ -421,6 +421,16 @@ class HierarchicalConfig(_Closed):
                     "one sequence (0: strictly consecutive)",
     )
     min_length: int = Field(1, ge=1, description="sequences shorter than this (keyframes) are dropped")
+    max_sequence_s: Optional[float] = Field(
+        2.0, gt=0,
+        description="a finer scale of sequences: runs spanning more than this (s) are also cut into the fewest "
+                    "equal-time parts no longer than it, linked among themselves in a second sequence graph "
+                    "(its own t_s); the frame pairs only it reaches join the whole runs' candidates, marked "
+                    "why.finer and verified after all of them (slam.frontend.loops.hierarchical._sequence_scales). "
+                    "A long run's SeqVLAD blurs its places: on the rendered apartment walks (1 of 7 clusters one "
+                    "17 s run) the noisy-odometry experiment's hierarchical APE went 0.176 -> 0.162 and 0.159 -> "
+                    "0.145 m with 2 s (benchmarks/README.md, session 26); none = the whole runs alone (the paper)",
+    )
     sequence_descriptor: Literal["seqvlad", "mean", "fixed"] = Field(
         "seqvlad",
         description="'seqvlad': one VLAD over all local features of the sequence; 'mean': mean "

@@ -403,7 +403,22 @@ def select_for_verification(candidates: list, budget: int, radius: int, order: s
     a link keep the score order. (Round-robin over links instead — the second of every link
     before any third — verified 35 true edges of 221 tried on the rendered office walk at 5 Hz,
     against 108 of 241 for this order and 104 of 221 for score order: most links are weak, their
-    second pairs rarely verify.)"""
+    second pairs rarely verify.)
+
+    Either order, candidates marked ``why["finer"]`` (pairs only the hierarchical mode's finer
+    scale of sequences reaches, ``loops.hierarchical.max_sequence_s``) come after all the others,
+    in the same order among themselves: a budget spent before them verifies what the whole runs
+    alone would have given, and one that reaches them adds the places those miss."""
+    finer = [c for c in candidates if (c.why or {}).get("finer")]
+    if not finer:
+        return _select_group(candidates, budget, radius, order)
+    others = [c for c in candidates if not (c.why or {}).get("finer")]
+    return (_select_group(others, budget, radius, order)
+            + _select_group(finer, max(budget - len(others), 0), radius, order))
+
+
+def _select_group(candidates: list, budget: int, radius: int, order: str) -> list:
+    """:func:`select_for_verification` within one group of candidates."""
     if order == "per_link":
         firsts, rest, seen = [], [], set()
         for k, c in enumerate(candidates):

@@ -355,6 +355,30 @@ def test_per_link_order_spreads_the_budget_over_sequence_links():
     assert select_for_verification(plain, 3, 0, "per_link") == plain[:3]
 
 
+def test_candidates_only_the_finer_sequences_reach_are_verified_after_all_the_others():
+    from slam.pipeline import select_for_verification
+    from slam.types import LoopCandidate
+
+    def cand(k, score, link, finer=False):
+        why = {"mode": "hierarchical", "sequences": link}
+        if finer:
+            why["finer"] = True
+        return LoopCandidate(k, 100 + k, score, why)
+
+    # The finer pairs score highest, and one of their links is new: still after every other pair.
+    candidates = [cand(0, 0.95, (10, 11), True), cand(1, 0.9, (0, 5)), cand(2, 0.85, (12, 13), True),
+                  cand(3, 0.8, (0, 5)), cand(4, 0.7, (1, 6)), cand(5, 0.6, (10, 11), True)]
+    for order in ("per_link", "score"):
+        chosen = select_for_verification(candidates, 6, 0, order)
+        assert [c.i for c in chosen[:3]] == ([1, 4, 3] if order == "per_link" else [1, 3, 4])
+        assert [c.i for c in chosen[3:]] == ([0, 2, 5] if order == "per_link" else [0, 2, 5])
+        # A budget that ends within the others verifies none of the finer pairs.
+        assert not any(c.why.get("finer") for c in select_for_verification(candidates, 3, 0, order))
+        assert [c.i for c in select_for_verification(candidates, 4, 0, order)][-1] == 0
+    # Near-duplicate suppression works inside each group, as before.
+    assert [c.i for c in select_for_verification(candidates, 6, 2, "score")] == [1, 4, 3, 0, 5, 2]
+
+
 def _timed_verifier(seconds: dict):
     """Stands in for the Verifier (its verify_queue, on any number of threads): every pair
     costs ``seconds`` (as recorded, not slept) and is rejected; ``cost`` charges what the pairs

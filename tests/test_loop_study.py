@@ -41,8 +41,19 @@ def test_loops_command_on_fr1_rpy_with_ground_truth_poses(data_dir, tmp_path):
     ids = topology["keyframe_ids"]
     assert topology["k"] == len(topology["clusters"]) and topology["k"] in topology["k_range"]
     assert sorted(k for c in topology["clusters"] for k in c) == sorted(ids)
-    sequences = topology["sequences"]
+    hcfg = load_config(out / "config.yaml").loops.hierarchical
+    every = topology["sequences"]
+    sequences = [q for q in every if not q["finer"]]
+    finer = [q for q in every if q["finer"]]
+    assert every == sequences + finer   # the whole runs first, then the finer scale's parts
     assert sorted(k for q in sequences for k in q["keyframes"]) == sorted(ids)
+    # The finer scale (max_sequence_s) cuts the same runs into parts no longer than that, which
+    # again cover every keyframe once, each inside one whole run.
+    assert finer and sorted(k for q in finer for k in q["keyframes"]) == sorted(ids)
+    run_of = {k: n for n, q in enumerate(sequences) for k in q["keyframes"]}
+    for q in finer:
+        assert q["t_end"] - q["t_start"] <= hcfg.max_sequence_s + 1e-9, q
+        assert len({run_of[k] for k in q["keyframes"]}) == 1, q
     position = {k: n for n, k in enumerate(ids)}
     max_gap = load_config(out / "config.yaml").loops.hierarchical.max_gap   # keyframes of other clusters a run may skip
     for q in sequences:
@@ -54,8 +65,13 @@ def test_loops_command_on_fr1_rpy_with_ground_truth_poses(data_dir, tmp_path):
         assert all(b[0] - a[-1] > max_gap + 1 for a, b in zip(runs, runs[1:])), (c, runs)
     assert 1 < len(sequences) < len(ids)
     links = topology["graph_edges"]
-    assert links and all(e["a"] != e["b"] and e["similarity"] >= topology["thresholds"]["sequence"]
-                         for e in links)
+    n_whole = len(sequences)
+    whole_links = [e for e in links if e["a"] < n_whole]
+    finer_links = [e for e in links if e["a"] >= n_whole]
+    assert whole_links and all(e["a"] != e["b"] and e["b"] < n_whole
+                               and e["similarity"] >= topology["thresholds"]["sequence"] for e in whole_links)
+    assert all(e["a"] != e["b"] and e["b"] >= n_whole and e["similarity"] >= topology["thresholds"]["sequence_finer"]
+               for e in finer_links)
     for name in ("loops.md", "pr_curves.png", "view_angles.png", "loops_trajectory.png",
                  "hierarchical/topology.png", "hierarchical/candidates.csv", "config.yaml"):
         assert (out / name).is_file(), name

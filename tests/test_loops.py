@@ -39,7 +39,10 @@ def make_keyframes(timestamps) -> list[Keyframe]:
 # The constructed descriptors of these tests live on an absolute cosine scale; the shipped
 # defaults use percentile thresholds (calibrated on real and rendered VLADs), so the unit tests
 # of each step pin the absolute thresholds they were written for.
-ABSOLUTE = dict(sequence_threshold=0.5, frame_threshold=0.3, sequence_percentile=None, frame_percentile=None)
+# They also test the paper's whole runs alone (max_sequence_s=None); the finer scale of sequences
+# that the default adds has tests of its own, which set it.
+ABSOLUTE = dict(sequence_threshold=0.5, frame_threshold=0.3, sequence_percentile=None, frame_percentile=None,
+                max_sequence_s=None)
 
 
 def H(**overrides) -> HierarchicalConfig:
@@ -187,6 +190,24 @@ def test_split_runs_known_splits():
     assert hier.split_runs([0, 2, 3], max_gap=1) == [[0, 2, 3]]
     assert hier.split_runs([], max_gap=1) == []
     assert hier.cut_fixed([[0, 1, 2, 3, 4], [7, 8]], 2) == [[0, 1], [2, 3], [4], [7, 8]]
+
+
+def test_cut_long_splits_only_runs_longer_than_the_span_into_equal_time_parts():
+    times = {0: 0.0, 1: 0.5, 2: 1.0, 3: 1.2, 4: 3.0, 5: 3.9, 7: 10.0, 8: 10.4}
+    # 0..5 spans 3.9 s: two parts of 1.95 s (cut at 1.95 s); 7..8 spans 0.4 s and stays whole.
+    assert hier.cut_long([[0, 1, 2, 3, 4, 5], [7, 8]], times, 2.0) == [[0, 1, 2, 3], [4, 5], [7, 8]]
+    # Three parts of 1.3 s: [0, 1.3), [1.3, 2.6), [2.6, 3.9]; the empty middle part is not a sequence.
+    assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 1.5) == [[0, 1, 2, 3], [4, 5]]
+    assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 3.9) == [[0, 1, 2, 3, 4, 5]]
+    assert hier.cut_long([[4]], times, 0.1) == [[4]]
+    # Every part spans at most the limit, and nothing is lost or reordered.
+    rng = np.random.default_rng(0)
+    stamps = np.cumsum(rng.uniform(0.05, 0.6, 200))
+    run = list(range(200))
+    parts = hier.cut_long([run], dict(enumerate(stamps)), 2.0)
+    assert sum(parts, []) == run
+    assert all(stamps[p[-1]] - stamps[p[0]] <= 2.0 for p in parts)
+    assert len(parts) == int(np.ceil((stamps[-1] - stamps[0]) / 2.0))
 
 
 def test_build_sequences_per_cluster_with_min_length():
@@ -387,6 +408,67 @@ def _opposite_revisit(seed: int = 4):
     # Forward keyframe p sees positions p..p+2, backward keyframe 35 - q sees q-2..q.
     overlapping = {(p, 35 - q) for p in range(12) for q in range(12) if 0 <= q - p <= 4}
     return make_keyframes(np.arange(36, dtype=float)), d, overlapping
+
+
+def _revisit_inside_one_run(seed: int = 5):
+    """30 keyframes 1 s apart that all look alike (one cluster: K is fixed at 1), each seeing
+    8 of the 12 features of its place: places 0-9 three keyframes each, except that keyframes
+    20-22 see place 0 again instead of place 6, 20 s after keyframes 0-2."""
+    world = FeatureWorld(seed)
+    rng = np.random.default_rng(seed)
+    places = [world.new(12) for _ in range(10)]
+    place_of = [k // 3 for k in range(30)]
+    place_of[20:23] = [0, 0, 0]
+    seen = [list(rng.choice(places[p], 8, replace=False)) for p in place_of]
+    return make_keyframes(np.arange(30, dtype=float)), world.descriptors(seen)
+
+
+def test_a_revisit_inside_one_long_run_is_found_only_at_the_finer_scale():
+    keyframes, d = _revisit_inside_one_run()
+    whole = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=1)))
+    # One cluster, one run: the paper's graph has nothing to link the revisit to.
+    assert len(whole.topology["sequences"]) == 1 and whole.candidates == []
+    assert any("single sequence" in n for n in whole.notes)
+    assert whole.topology["thresholds"]["sequence_finer"] is None
+    finer = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=1, max_sequence_s=2.0)))
+    seqs = finer.topology["sequences"]
+    assert [s["finer"] for s in seqs] == [False] + [True] * (len(seqs) - 1)
+    assert all(s["t_end"] - s["t_start"] <= 2.0 for s in seqs[1:])
+    assert sorted(sum((s["keyframes"] for s in seqs[1:]), [])) == list(range(30))
+    pairs = {(c.i, c.j) for c in finer.candidates}
+    first, again = {0, 1, 2}, {20, 21, 22}
+    assert pairs and all(i in first and j in again for i, j in pairs)
+    assert (0, 20) in pairs or (1, 21) in pairs
+    for c in finer.candidates:  # a candidate names the finer link it came from, whose ends hold it
+        a, b = c.why["sequences"]
+        assert seqs[a]["finer"] and seqs[b]["finer"]
+        assert c.i in seqs[a]["keyframes"] and c.j in seqs[b]["keyframes"]
+    assert finer.topology["thresholds"]["sequence_finer"] == pytest.approx(0.5)
+    json.dumps(finer.topology)
+
+
+def test_the_finer_scale_only_adds_candidates():
+    keyframes, d, _ = clustered_descriptors(300, seed=4)
+    base = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
+    both = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(max_sequence_s=4.0)))
+    old = {(c.i, c.j): (c.score, c.why) for c in base.candidates}
+    new = {(c.i, c.j): (c.score, c.why) for c in both.candidates}
+    assert old and set(old) <= set(new) and len(new) > len(old)
+    # The whole runs' candidates are exactly the paper's (a pair both scales reach stays with the
+    # whole runs' link, score and all); only the others are marked finer.
+    assert all(new[p] == old[p] for p in old)
+    assert all(new[p][1]["finer"] for p in set(new) - set(old))
+    # The whole runs are as before, numbered first; the links among them too.
+    n_whole = len(base.topology["sequences"])
+    assert [s["keyframes"] for s in both.topology["sequences"][:n_whole]] == \
+        [s["keyframes"] for s in base.topology["sequences"]]
+    whole_links = [e for e in both.topology["graph_edges"] if e["a"] < n_whole and e["b"] < n_whole]
+    assert whole_links == base.topology["graph_edges"]
+    assert all(e["a"] >= n_whole and e["b"] >= n_whole for e in both.topology["graph_edges"][len(whole_links):])
+    # With no run longer than the finer span there is no finer scale at all.
+    same = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(max_sequence_s=1000.0)))
+    assert [(c.i, c.j, c.score, c.why) for c in same.candidates] == [(c.i, c.j, c.score, c.why) for c in base.candidates]
+    assert not any(s["finer"] for s in same.topology["sequences"])
 
 
 def test_opposite_direction_revisit_found_by_hierarchical_not_by_retrieval():
@@ -651,9 +733,10 @@ def test_plot_topology_writes_a_png(tmp_path):
         hier.plot_topology(positions[:10], topo, tmp_path / "bad.png")
 
 
-def test_scaling_smoke_2000_keyframes():
+@pytest.mark.parametrize("max_sequence_s", [None, 6.0])
+def test_scaling_smoke_2000_keyframes(max_sequence_s):
     keyframes, d, place = clustered_descriptors(2000, seed=11)
-    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(max_sequence_s=max_sequence_s)))
     assert result.candidates and result.topology["k"] >= 2
-    assert len(result.topology["sequences"]) < 2000 / 3
+    assert len([q for q in result.topology["sequences"] if not q["finer"]]) < 2000 / 3
     assert np.mean([place[c.i] == place[c.j] for c in result.candidates]) > 0.9

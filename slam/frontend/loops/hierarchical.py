@@ -8,7 +8,11 @@ Five steps, each a function below:
 2. :func:`split_runs` / :func:`build_sequences` — every cluster is split into sequences,
    maximal runs of temporally consecutive keyframes allowing ``max_gap`` keyframes of other
    clusters in between; variable length; optionally cut into fixed-length chunks
-   (:func:`cut_fixed`, the paper's ablation) and short ones dropped.
+   (:func:`cut_fixed`, the paper's ablation) and short ones dropped. With
+   ``max_sequence_s`` steps 2-4 run at a second, finer scale too (:func:`_sequence_scales`):
+   runs longer than that are also cut into equal-time parts (:func:`cut_long`) with their own
+   sequence graph, so a place that one part of a long run shares with another run, or that a
+   long run revisits itself, is linked.
 3. :func:`sequence_descriptors` — one descriptor per sequence: SeqVLAD (one VLAD over all
    local features of the sequence), or the L2-normalised mean of its frames' global
    descriptors; optionally PCA (:func:`reduce_pca`).
@@ -240,6 +244,23 @@ def split_runs(positions: Sequence[int], max_gap: int) -> list[list[int]]:
     return [chunk.tolist() for chunk in np.split(positions, breaks)]
 
 
+def cut_long(runs: list[list[int]], times: dict[int, float], max_span_s: float) -> list[list[int]]:
+    """Cut every run whose keyframes span more than ``max_span_s`` seconds into the fewest parts
+    of equal time span no longer than that (``times``: position -> timestamp); the parts keep
+    their variable keyframe counts. A run of 17 s with 10 s -> two runs of ~8.5 s each."""
+    out = []
+    for run in runs:
+        t = np.array([times[p] for p in run], dtype=np.float64)
+        span = float(t[-1] - t[0]) if len(t) else 0.0
+        parts = int(np.ceil(span / max_span_s)) if span > max_span_s else 1
+        if parts == 1:
+            out.append(run)
+            continue
+        part = np.minimum(((t - t[0]) / span * parts).astype(np.int64), parts - 1)
+        out.extend([p for p, k in zip(run, part) if k == q] for q in range(parts) if np.any(part == q))
+    return out
+
+
 def cut_fixed(runs: list[list[int]], length: int) -> list[list[int]]:
     """Cut every run into consecutive chunks of ``length`` items (the last chunk may be shorter)."""
     return [run[s:s + length] for run in runs for s in range(0, len(run), length)]
@@ -248,25 +269,34 @@ def cut_fixed(runs: list[list[int]], length: int) -> list[list[int]]:
 @dataclass
 class Sequences:
     """Step 2's result, sequences numbered by start time. rows: per sequence, its input rows
-    in time order; cluster: (S,) cluster of each; t_start/t_end: (S,) time span (s)."""
+    in time order; cluster: (S,) cluster of each; t_start/t_end: (S,) time span (s); finer: (S,)
+    bool, True for the sequences of the finer scale (``max_sequence_s``), numbered after the
+    whole runs'."""
 
     rows: list[np.ndarray]
     cluster: np.ndarray
     t_start: np.ndarray
     t_end: np.ndarray
+    finer: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.finer is None:
+            self.finer = np.zeros(len(self.rows), dtype=bool)
 
     def __len__(self) -> int:
         return len(self.rows)
 
 
 def build_sequences(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
-                    config: HierarchicalConfig, notes: list[str]) -> Sequences:
+                    config: HierarchicalConfig, notes: list[str], max_span_s: float | None = None) -> Sequences:
     """Step 2: split each cluster into sequences.
 
     rows: (n,) input rows that were clustered, labels: (n,) their clusters. Gaps are counted in
     keyframes of the whole time-ordered keyframe list (a keyframe left out for a bad
-    descriptor counts as a gap). ``sequence_descriptor == 'fixed'`` cuts every run into chunks
-    of ``fixed_length``; sequences shorter than ``min_length`` are dropped (noted).
+    descriptor counts as a gap). ``max_span_s``: runs spanning more are cut into equal-time parts
+    (:func:`cut_long`, the finer scale of ``max_sequence_s``). ``sequence_descriptor == 'fixed'``
+    cuts every run into chunks of ``fixed_length``; sequences shorter than ``min_length`` are
+    dropped (noted).
     """
     found = []
     for c in np.unique(labels):
@@ -274,6 +304,8 @@ def build_sequences(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
         members = members[np.argsort(table.rank[members], kind="stable")]
         by_rank = {int(table.rank[m]): int(m) for m in members}
         runs = split_runs(sorted(by_rank), config.max_gap)
+        if max_span_s is not None:
+            runs = cut_long(runs, {p: float(table.timestamps[by_rank[p]]) for p in by_rank}, max_span_s)
         if config.sequence_descriptor == "fixed":
             runs = cut_fixed(runs, config.fixed_length)
         found.extend((int(c), np.array([by_rank[p] for p in run], dtype=np.int64)) for run in runs)
@@ -390,13 +422,16 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
 # --- step 5: frame pairs -------------------------------------------------------------------
 
 def frame_pairs(edges: list[tuple[int, int, float]], sequences: Sequences, table: KeyframeTable,
-                threshold: float, temporal_window_s: float, max_pairs_per_link: int | None = None):
+                threshold: float, temporal_window_s: float, max_pairs_per_link: int | None = None,
+                edge_rank: np.ndarray | None = None):
     """Step 5: frame pairs inside linked sequences.
 
     For every edge (a, b, s), every (row in a, row in b) with global cosine >= threshold and
     more than ``temporal_window_s`` apart. Returns arrays (row_i, row_j, score, edge index),
     row_i having the smaller keyframe id, one entry per pair: a pair reached through several
-    edges keeps its highest score (ties: the first edge).
+    edges keeps its highest score (ties: the first edge). ``edge_rank`` (one int per edge): a
+    pair goes to the edges of the lowest rank that reach it first, then by score (the whole runs'
+    links before the finer scale's, so the paper's candidates are what they are without it).
     """
     g = table.global_descriptors
     parts = []
@@ -417,8 +452,9 @@ def frame_pairs(edges: list[tuple[int, int, float]], sequences: Sequences, table
     swap = table.ids[row_a] > table.ids[row_b]
     row_i = np.where(swap, row_b, row_a)
     row_j = np.where(swap, row_a, row_b)
-    # Sort by pair, best score first within a pair, then keep the first of each pair.
-    order = np.lexsort((edge, -score, row_j, row_i))
+    # Sort by pair, lowest edge rank and best score first within a pair, then keep the first of each pair.
+    rank = np.zeros(len(edge), dtype=np.int64) if edge_rank is None else np.asarray(edge_rank, np.int64)[edge]
+    order = np.lexsort((edge, -score, rank, row_j, row_i))
     row_i, row_j, score, edge = row_i[order], row_j[order], score[order], edge[order]
     first = np.ones(len(row_i), dtype=bool)
     first[1:] = (row_i[1:] != row_i[:-1]) | (row_j[1:] != row_j[:-1])
@@ -464,6 +500,53 @@ def _threshold(absolute: float, percentile: float | None, x, t0, t1, config, nam
     return float(max(absolute, relative))
 
 
+# --- steps 2-4 at one or two scales ---------------------------------------------------------
+
+def _sequence_scales(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray, descriptors: Any,
+                     config: HierarchicalConfig, notes: list[str]):
+    """Steps 2-4: sequences, their descriptors and the sequence graph, for the whole runs (the
+    paper) and, with ``max_sequence_s``, again for the runs cut into parts no longer than that.
+
+    A whole run can be long (on the rendered apartment walk one cluster was one 17 s run of 98
+    keyframes): its SeqVLAD then blurs every place along it, so a place it shares with one part
+    of another run does not link the two, and a place it revisits itself cannot be linked at all
+    (a sequence has no link to itself). The finer scale links the parts; its graph has its own
+    t_s (the percentile over the parts' pairs) and links only sequences of its own scale, and the
+    two graphs' frame pairs are merged in :func:`frame_pairs` (a pair the whole runs' links reach
+    stays theirs, so their candidates are exactly what they are without the finer scale; the
+    others are marked ``finer`` and verified after them). Returns (sequences of both scales,
+    whole runs first; links as indices into them; the whole runs' t_s; the finer scale's t_s or
+    None)."""
+    empty = Sequences([], np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    found, links, thresholds = [], [], []
+    spans = [None] if config.max_sequence_s is None else [None, config.max_sequence_s]
+    for span in spans:
+        scale_notes = notes if span is None else []
+        seqs = build_sequences(table, rows, labels, config, scale_notes, span) if len(rows) else empty
+        if span is not None and len(seqs) == len(found[0]):
+            break  # no run is longer than the finer scale: it would repeat the whole runs
+        desc = sequence_descriptors(seqs, descriptors, table.global_descriptors, config.sequence_descriptor,
+                                    scale_notes)
+        if config.pca_dim is not None:
+            desc = reduce_pca(desc, config.pca_dim, config.seed, scale_notes)
+        t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc, seqs.t_start, seqs.t_end,
+                         config, "sequence", scale_notes)
+        offset = sum(len(f) for f in found)
+        links.extend((a + offset, b + offset, sim) for a, b, sim in
+                     sequence_graph(desc, seqs, t_s, config.temporal_window_s, config.max_links_per_sequence))
+        found.append(seqs)
+        thresholds.append(t_s)
+        notes.extend(f"finer sequences (max_sequence_s={span:g}): {n}" for n in scale_notes if span is not None)
+    if len(found) == 1:
+        return found[0], links, thresholds[0], None
+    whole, fine = found
+    return (Sequences(rows=whole.rows + fine.rows, cluster=np.concatenate([whole.cluster, fine.cluster]),
+                      t_start=np.concatenate([whole.t_start, fine.t_start]),
+                      t_end=np.concatenate([whole.t_end, fine.t_end]),
+                      finer=np.concatenate([np.zeros(len(whole), bool), np.ones(len(fine), bool)])),
+            links, thresholds[0], thresholds[1])
+
+
 # --- the detector --------------------------------------------------------------------------
 
 def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: HierarchicalConfig) -> DetectorOutput:
@@ -472,7 +555,8 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     descriptors: KeyframeDescriptors — ``global_descriptors`` (K, D) float32 for clustering and
     frame pairs, ``local_descriptors`` (K arrays (N_i, 128)) and ``vlad.encode`` for SeqVLAD.
     Candidates: why = {"mode": "hierarchical", "sequences": (seq of i, seq of j), "clusters":
-    (cluster of i, cluster of j), "sequence_similarity": s}, score = frame cosine. The
+    (cluster of i, cluster of j), "sequence_similarity": s}, plus "finer": True for a pair that
+    only the finer scale's links reach (``max_sequence_s``), score = frame cosine. The
     topology dict (see :func:`topology_dict`) is returned even when there are no candidates.
     """
     notes: list[str] = []
@@ -485,42 +569,41 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
         notes.append(f"{len(rows)} usable keyframe(s): no loop possible")
     clustering = cluster_keyframes(table.global_descriptors[rows], config)
     notes.extend(clustering.notes)
-    sequences = build_sequences(table, rows, clustering.labels, config, notes) if len(rows) else \
-        Sequences([], np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    if len(sequences) == 1:
-        notes.append("a single sequence: the traversal never leaves and comes back, no loop to link")
-    desc = sequence_descriptors(sequences, descriptors, table.global_descriptors,
-                                config.sequence_descriptor, notes)
-    if config.pca_dim is not None:
-        desc = reduce_pca(desc, config.pca_dim, config.seed, notes)
-    t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc,
-                     sequences.t_start, sequences.t_end, config, "sequence", notes)
-    edges = sequence_graph(desc, sequences, t_s, config.temporal_window_s, config.max_links_per_sequence)
+    sequences, edges, t_s, t_fine = _sequence_scales(table, rows, clustering.labels, descriptors, config, notes)
     t_g = _threshold(config.frame_threshold, config.frame_percentile, table.global_descriptors[rows],
                      table.timestamps[rows], table.timestamps[rows], config, "frame", notes)
+    link_scale = np.array([int(sequences.finer[a]) for a, _, _ in edges], dtype=np.int64)
     row_i, row_j, score, edge = frame_pairs(edges, sequences, table, t_g, config.temporal_window_s,
-                                            config.max_pairs_per_link)
+                                            config.max_pairs_per_link, edge_rank=link_scale)
     # Best first, so that detect_loops' final sort finds the list already in order.
     order = np.lexsort((table.ids[row_j], table.ids[row_i], -score))
     row_i, row_j, score, edge = row_i[order], row_j[order], score[order], edge[order]
-    seq_of = np.full(len(table), -1, dtype=np.int64)
+    # A keyframe is in one sequence per scale (two when runs are also cut finer): a candidate's
+    # sequences are its link's two ends, found in the scale the link belongs to.
+    seq_of = np.full((2, len(table)), -1, dtype=np.int64)
     for s, rs in enumerate(sequences.rows):
-        seq_of[rs] = s
+        seq_of[int(sequences.finer[s]), rs] = s
     cluster = sequences.cluster.tolist()
     ids = table.ids.tolist()
     candidates = []
     # frame_pairs already puts the smaller keyframe id first.
     with gc_paused():
+        scale = link_scale[edge] if len(edge) else np.zeros(0, dtype=np.int64)
         for ri, rj, sc, e, si, sj in zip(row_i.tolist(), row_j.tolist(), score.tolist(), edge.tolist(),
-                                         seq_of[row_i].tolist(), seq_of[row_j].tolist()):
+                                         seq_of[scale, row_i].tolist(), seq_of[scale, row_j].tolist()):
             why = {"mode": "hierarchical", "sequences": (si, sj), "clusters": (cluster[si], cluster[sj]),
                    "sequence_similarity": edges[e][2]}
+            if link_scale[e]:
+                why["finer"] = True  # only the finer scale reaches it: verified after the rest
             candidates.append(LoopCandidate(ids[ri], ids[rj], sc, why))
+    whole = int((~sequences.finer).sum())
+    if whole == 1:
+        notes.append("a single sequence: the traversal never leaves and comes back, no loop to link")
     if len(sequences) > 1 and not edges:
         notes.append(f"no sequence pair reaches t_s={t_s:.3g} outside the {config.temporal_window_s:g} s window")
     elif edges and not candidates:
         notes.append(f"{len(edges)} linked sequence pair(s), but no frame pair reaches t_g={t_g:.3g}")
-    topology = topology_dict(table, rows, clustering, sequences, edges, config, t_s, t_g)
+    topology = topology_dict(table, rows, clustering, sequences, edges, config, t_s, t_g, t_fine)
     log.debug("hierarchical: K=%d, %d sequences, %d links, %d candidates",
               clustering.k, len(sequences), len(edges), len(candidates))
     return DetectorOutput(candidates, topology, notes)
@@ -528,14 +611,16 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
 
 def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering, sequences: Sequences,
                   edges: list[tuple[int, int, float]], config: HierarchicalConfig,
-                  t_s: float, t_g: float) -> dict:
+                  t_s: float, t_g: float, t_fine: float | None = None) -> dict:
     """The JSON-serialisable topology (written as topology.json).
 
     {"k", "k_selection", "inertia" (per K of "k_range", on "inertia_sample_size" keyframes),
     "k_range", "keyframe_ids" (input order), "clusters": [[keyframe ids] per cluster],
-    "sequences": [{"id", "cluster", "keyframes", "t_start", "t_end"}], "graph_edges":
+    "sequences": [{"id", "cluster", "keyframes", "t_start", "t_end", "finer"}], "graph_edges":
     [{"a", "b", "similarity"}] (sequence ids), "thresholds": {"sequence", "frame",
-    "temporal_window_s", "sequence_descriptor"}}. Only plain ints, floats, strings and lists.
+    "temporal_window_s", "sequence_descriptor", "max_sequence_s", "sequence_finer"}}; "finer"
+    marks the parts of the ``max_sequence_s`` scale, "sequence_finer" is their t_s (None without
+    that scale). Only plain ints, floats, strings, bools, None and lists.
     """
     ids = table.ids
     clusters = [[int(ids[r]) for r in sorted(rows[clustering.labels == c], key=lambda r: table.rank[r])]
@@ -550,13 +635,16 @@ def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering
         "clusters": clusters,
         "sequences": [
             {"id": s, "cluster": int(sequences.cluster[s]), "keyframes": [int(ids[r]) for r in rs],
-             "t_start": float(sequences.t_start[s]), "t_end": float(sequences.t_end[s])}
+             "t_start": float(sequences.t_start[s]), "t_end": float(sequences.t_end[s]),
+             "finer": bool(sequences.finer[s])}
             for s, rs in enumerate(sequences.rows)
         ],
         "graph_edges": [{"a": int(a), "b": int(b), "similarity": float(sim)} for a, b, sim in edges],
         "thresholds": {"sequence": float(t_s), "frame": float(t_g),
                        "temporal_window_s": float(config.temporal_window_s),
-                       "sequence_descriptor": config.sequence_descriptor},
+                       "sequence_descriptor": config.sequence_descriptor,
+                       "max_sequence_s": None if config.max_sequence_s is None else float(config.max_sequence_s),
+                       "sequence_finer": None if t_fine is None else float(t_fine)},
     }
 
 
@@ -566,7 +654,9 @@ def _empty_topology(config: HierarchicalConfig) -> dict:
             "graph_edges": [],
             "thresholds": {"sequence": float(config.sequence_threshold), "frame": float(config.frame_threshold),
                            "temporal_window_s": float(config.temporal_window_s),
-                           "sequence_descriptor": config.sequence_descriptor}}
+                           "sequence_descriptor": config.sequence_descriptor,
+                           "max_sequence_s": None if config.max_sequence_s is None else float(config.max_sequence_s),
+                           "sequence_finer": None}}
 
 
 # --- picture -------------------------------------------------------------------------------
