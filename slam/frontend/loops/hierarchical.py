@@ -690,21 +690,33 @@ def plot_topology(positions: np.ndarray, topology: dict, path: Path | str) -> Pa
     for c, members in enumerate(topology.get("clusters", [])):
         rows = [row_of[i] for i in members if i in row_of]
         ax.scatter(xy[rows, 0], xy[rows, 1], s=10, color=cmap(c % 20), label=f"cluster {c}", zorder=2)
-    centroid = {}
+    centroid, finer = {}, set()
     for seq in topology.get("sequences", []):
         rows = [row_of[i] for i in seq["keyframes"] if i in row_of]
         if rows:
             centroid[seq["id"]] = xy[rows].mean(axis=0)
+        if seq.get("finer"):
+            finer.add(seq["id"])
+    n_finer_links = 0
     for edge in topology.get("graph_edges", []):
         if edge["a"] in centroid and edge["b"] in centroid:
             a, b = centroid[edge["a"]], centroid[edge["b"]]
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="crimson", linewidth=0.8, alpha=0.6, zorder=3)
+            if edge["a"] in finer:  # the finer scale's links: thinner, dashed, under the whole runs'
+                n_finer_links += 1
+                ax.plot([a[0], b[0]], [a[1], b[1]], color="darkorange", linewidth=0.6, alpha=0.5,
+                        linestyle="--", zorder=3)
+            else:
+                ax.plot([a[0], b[0]], [a[1], b[1]], color="crimson", linewidth=0.9, alpha=0.7, zorder=4)
     names = "xyz"
     ax.set_xlabel(f"{names[axes[0]]} (m)")
     ax.set_ylabel(f"{names[axes[1]]} (m)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"topology: K={topology.get('k')}, {len(topology.get('sequences', []))} sequences, "
-                 f"{len(topology.get('graph_edges', []))} sequence links")
+    n_seq, n_links = len(topology.get("sequences", [])) - len(finer), len(topology.get("graph_edges", [])) - n_finer_links
+    title = f"topology: K={topology.get('k')}, {n_seq} sequences, {n_links} sequence links"
+    if finer:
+        title += (f"\n(dashed: {n_finer_links} links of {len(finer)} parts <= "
+                  f"{(topology.get('thresholds') or {}).get('max_sequence_s')} s)")
+    ax.set_title(title, fontsize=10)
     if 0 < len(topology.get("clusters", [])) <= 12:
         ax.legend(fontsize=7, loc="best", markerscale=1.5)
     with atomic_path(path) as tmp:
