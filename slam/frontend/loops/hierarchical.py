@@ -523,7 +523,8 @@ def _sequence_scales(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
     for span in spans:
         scale_notes = notes if span is None else []
         seqs = build_sequences(table, rows, labels, config, scale_notes, span) if len(rows) else empty
-        if span is not None and len(seqs) == len(found[0]):
+        if span is not None and len(seqs) == len(found[0]) and all(
+                np.array_equal(a, b) for a, b in zip(seqs.rows, found[0].rows)):
             break  # no run is longer than the finer scale: it would repeat the whole runs
         desc = sequence_descriptors(seqs, descriptors, table.global_descriptors, config.sequence_descriptor,
                                     scale_notes)
