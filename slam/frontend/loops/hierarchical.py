@@ -72,6 +72,13 @@ log = logging.getLogger(__name__)
 # Random pairs drawn to estimate a percentile threshold.
 _PERCENTILE_SAMPLE = 200_000
 _DOT_CHUNK = 1024  # pairs per chunk of percentile_threshold's dot products
+# sequence_graph's first pass bounds the link cap from below by this much less than each
+# sequence's max_links-th best cosine (float32 products of the same pair in two blocks differ
+# by ~1e-7), so no edge the cap keeps is left out.
+_FLOOR_MARGIN = 1e-4
+# ... and runs only for graphs of more sequences than this (a few hundred thousand edges at most
+# below it, which _link_cap ranks in well under a second; above it a second pass of products).
+_FLOOR_PASS_ABOVE = 2000
 
 
 # --- step 1: clusters ----------------------------------------------------------------------
@@ -394,29 +401,63 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
     fraction of all pairs.
     """
     s = len(desc)
-    edges = []
     step = block_rows(s, s)
-    for start in range(0, s, step):
-        stop = min(s, start + step)
-        sims = desc[start:stop] @ desc.T
-        a = np.arange(start, stop)[:, None]
-        b = np.arange(s)[None, :]
-        gap = time_gap(sequences.t_start[a], sequences.t_end[a], sequences.t_start[b], sequences.t_end[b])
-        ok = (b > a) & (sims >= threshold) & (gap > temporal_window_s)
-        for ra, cb in zip(*np.nonzero(ok)):
-            edges.append((int(start + ra), int(cb), float(sims[ra, cb])))
-    if max_links is None or not edges:
-        return edges
-    ranked = sorted(range(len(edges)), key=lambda e: -edges[e][2])
-    count = np.zeros(s, dtype=np.int64)
-    keep = np.zeros(len(edges), dtype=bool)
-    for e in ranked:  # best first: an edge is kept while either end still has room
-        a, b, _ = edges[e]
-        if count[a] < max_links or count[b] < max_links:
-            keep[e] = True
-            count[a] += 1
-            count[b] += 1
-    return [edge for edge, k in zip(edges, keep) if k]
+
+    def blocks():
+        for start in range(0, s, step):
+            stop = min(s, start + step)
+            sims = desc[start:stop] @ desc.T
+            a = np.arange(start, stop)[:, None]
+            b = np.arange(s)[None, :]
+            gap = time_gap(sequences.t_start[a], sequences.t_end[a], sequences.t_start[b], sequences.t_end[b])
+            yield start, stop, sims, (b != a) & (sims >= threshold) & (gap > temporal_window_s), b > a
+
+    floor = None
+    if max_links is not None and s > max(max_links, _FLOOR_PASS_ABOVE):
+        # First pass: each sequence's max_links-th best similarity over all its partners. An edge
+        # below that at both its ends cannot survive the cap (_link_cap), so it is never listed:
+        # at 20 000 keyframes the finer scale has millions of edges above the threshold.
+        floor = np.full(s, -np.inf)
+        for start, stop, sims, ok, _ in blocks():
+            masked = np.where(ok, sims, -np.inf)
+            floor[start:stop] = -np.partition(-masked, max_links - 1, axis=1)[:, max_links - 1]
+        floor -= _FLOOR_MARGIN  # the same cosine from the other sequence's row may differ in its last bits
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for start, stop, sims, ok, upper in blocks():
+        keep = ok & upper
+        if floor is not None:
+            keep &= sims >= np.minimum(floor[start:stop, None], floor[None, :])
+        ra, cb = np.nonzero(keep)
+        parts.append(((start + ra).astype(np.int64), cb.astype(np.int64), sims[ra, cb]))
+    if not parts or not sum(len(p[0]) for p in parts):
+        return []
+    ea, eb, es = (np.concatenate(x) for x in zip(*parts))  # row-major: a, then b, ascending
+    if max_links is not None:
+        kept = _link_cap(ea, eb, es, max_links)
+        ea, eb, es = ea[kept], eb[kept], es[kept]
+    return list(zip(ea.tolist(), eb.tolist(), es.astype(np.float64).tolist()))
+
+
+def _link_cap(ea: np.ndarray, eb: np.ndarray, sims: np.ndarray, max_links: int) -> np.ndarray:
+    """Which edges survive the ``max_links`` cap: taken best first (ties in edge order), an edge
+    is kept while either end has fewer than ``max_links`` kept edges. That greedy keeps exactly
+    the edges among the first ``max_links`` of either end's edges in that order (while an end has
+    room every edge of it is kept, and once it has ``max_links`` it never has room again), so it is
+    computed here by ranking each end's edges, without a loop over the edges. Leaving out edges
+    below both ends' max_links-th best (sequence_graph's first pass) changes nothing: they come
+    after every edge they could rank against."""
+    n = len(ea)
+    order = np.argsort(-sims, kind="stable")
+    position = np.empty(n, dtype=np.int64)
+    position[order] = np.arange(n)
+    node = np.concatenate([ea, eb])
+    edge = np.concatenate([np.arange(n), np.arange(n)])
+    by_node = np.lexsort((position[edge], node))
+    sorted_node = node[by_node]
+    rank = np.arange(2 * n) - np.searchsorted(sorted_node, sorted_node, side="left")
+    keep = np.zeros(n, dtype=bool)
+    keep[edge[by_node[rank < max_links]]] = True
+    return keep
 
 
 # --- step 5: frame pairs -------------------------------------------------------------------
