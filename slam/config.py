@@ -424,7 +424,7 @@ class HierarchicalConfig(_Closed):
     max_sequence_s: Optional[float] = Field(
         2.0, gt=0,
         description="a finer scale of sequences: runs spanning more than this (s) are also cut into the fewest "
-                    "equal-time parts no longer than it, linked among themselves in a second sequence graph "
+                    "equal-time parts no longer than it (but of at least 5 keyframes), linked among themselves in a second sequence graph "
                     "(its own t_s); the frame pairs only it reaches join the whole runs' candidates, marked "
                     "why.finer and verified after all of them (slam.frontend.loops.hierarchical._sequence_scales). "
                     "A long run's SeqVLAD blurs its places: on the rendered apartment walks (1 of 7 clusters one "

@@ -200,6 +200,9 @@ def test_cut_long_splits_only_runs_longer_than_the_span_into_equal_time_parts():
     assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 1.5) == [[0, 1, 2, 3], [4, 5]]
     assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 3.9) == [[0, 1, 2, 3, 4, 5]]
     assert hier.cut_long([[4]], times, 0.1) == [[4]]
+    # At least min_keyframes a part: 6 keyframes, 3 a part at most -> 2 parts, not 3.
+    assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 1.5, min_keyframes=3) == [[0, 1, 2, 3], [4, 5]]
+    assert hier.cut_long([[0, 1, 2, 3, 4, 5]], times, 1.0, min_keyframes=4) == [[0, 1, 2, 3, 4, 5]]
     # Every part spans at most the limit, and nothing is lost or reordered.
     rng = np.random.default_rng(0)
     stamps = np.cumsum(rng.uniform(0.05, 0.6, 200))
@@ -411,32 +414,33 @@ def _opposite_revisit(seed: int = 4):
 
 
 def _revisit_inside_one_run(seed: int = 5):
-    """30 keyframes 1 s apart that all look alike (one cluster: K is fixed at 1), each seeing
-    8 of the 12 features of its place: places 0-9 three keyframes each, except that keyframes
-    20-22 see place 0 again instead of place 6, 20 s after keyframes 0-2."""
+    """30 keyframes 0.2 s apart (the rendered walks' rate) that all look alike (one cluster: K is
+    fixed at 1), each seeing 8 of the 12 features of its place: places 0-5 five keyframes each,
+    except that keyframes 20-24 see place 0 again instead of place 4, 4 s after keyframes 0-4."""
     world = FeatureWorld(seed)
     rng = np.random.default_rng(seed)
-    places = [world.new(12) for _ in range(10)]
-    place_of = [k // 3 for k in range(30)]
-    place_of[20:23] = [0, 0, 0]
+    places = [world.new(12) for _ in range(6)]
+    place_of = [k // 5 for k in range(30)]
+    place_of[20:25] = [0] * 5
     seen = [list(rng.choice(places[p], 8, replace=False)) for p in place_of]
-    return make_keyframes(np.arange(30, dtype=float)), world.descriptors(seen)
+    return make_keyframes(np.arange(30) * 0.2), world.descriptors(seen)
 
 
 def test_a_revisit_inside_one_long_run_is_found_only_at_the_finer_scale():
     keyframes, d = _revisit_inside_one_run()
-    whole = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=1)))
+    cfg = dict(k_selection=1, temporal_window_s=2.0)
+    whole = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(**cfg)))
     # One cluster, one run: the paper's graph has nothing to link the revisit to.
     assert len(whole.topology["sequences"]) == 1 and whole.candidates == []
     assert any("single sequence" in n for n in whole.notes)
     assert whole.topology["thresholds"]["sequence_finer"] is None
-    finer = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(k_selection=1, max_sequence_s=2.0)))
+    finer = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(**cfg, max_sequence_s=1.0)))
     seqs = finer.topology["sequences"]
     assert [s["finer"] for s in seqs] == [False] + [True] * (len(seqs) - 1)
-    assert all(s["t_end"] - s["t_start"] <= 2.0 for s in seqs[1:])
+    assert all(s["t_end"] - s["t_start"] <= 1.0 for s in seqs[1:])
     assert sorted(sum((s["keyframes"] for s in seqs[1:]), [])) == list(range(30))
     pairs = {(c.i, c.j) for c in finer.candidates}
-    first, again = {0, 1, 2}, {20, 21, 22}
+    first, again = set(range(5)), set(range(20, 25))
     assert pairs and all(i in first and j in again for i, j in pairs)
     assert (0, 20) in pairs or (1, 21) in pairs
     for c in finer.candidates:  # a candidate names the finer link it came from, whose ends hold it
@@ -445,6 +449,10 @@ def test_a_revisit_inside_one_long_run_is_found_only_at_the_finer_scale():
         assert c.i in seqs[a]["keyframes"] and c.j in seqs[b]["keyframes"]
     assert finer.topology["thresholds"]["sequence_finer"] == pytest.approx(0.5)
     json.dumps(finer.topology)
+    # Keyframes a second apart: the parts still hold 5 keyframes each (longer than the limit).
+    slow = make_keyframes(np.arange(30, dtype=float))
+    slow_finer = detect_loops("hierarchical", slow, d, LoopsConfig(hierarchical=H(k_selection=1, max_sequence_s=1.0)))
+    assert [len(s["keyframes"]) for s in slow_finer.topology["sequences"][1:]] == [5] * 6
 
 
 def test_the_finer_scale_only_adds_candidates():

@@ -79,6 +79,9 @@ _FLOOR_MARGIN = 1e-4
 # ... and runs only for graphs of more sequences than this (a few hundred thousand edges at most
 # below it, which _link_cap ranks in well under a second; above it a second pass of products).
 _FLOOR_PASS_ABOVE = 2000
+# The finer scale's parts hold at least this many keyframes (cut_long's min_keyframes): a 2 s part
+# is ~10 keyframes on the rendered walks (5 a second), 2 where keyframes come once a second.
+_MIN_PART_KEYFRAMES = 5
 
 
 # --- step 1: clusters ----------------------------------------------------------------------
@@ -251,15 +254,20 @@ def split_runs(positions: Sequence[int], max_gap: int) -> list[list[int]]:
     return [chunk.tolist() for chunk in np.split(positions, breaks)]
 
 
-def cut_long(runs: list[list[int]], times: dict[int, float], max_span_s: float) -> list[list[int]]:
+def cut_long(runs: list[list[int]], times: dict[int, float], max_span_s: float,
+             min_keyframes: int = 1) -> list[list[int]]:
     """Cut every run whose keyframes span more than ``max_span_s`` seconds into the fewest parts
     of equal time span no longer than that (``times``: position -> timestamp); the parts keep
-    their variable keyframe counts. A run of 17 s with 10 s -> two runs of ~8.5 s each."""
+    their variable keyframe counts. A run of 17 s with 10 s -> two runs of ~8.5 s each. Never
+    into more parts than ``min_keyframes`` per part allows (then parts are longer than
+    ``max_span_s``): where keyframes come slowly, a part of a few seconds would be a frame or two,
+    which the frame pairs already are, and their number would make the graph quadratic."""
     out = []
     for run in runs:
         t = np.array([times[p] for p in run], dtype=np.float64)
         span = float(t[-1] - t[0]) if len(t) else 0.0
         parts = int(np.ceil(span / max_span_s)) if span > max_span_s else 1
+        parts = max(1, min(parts, len(run) // max(min_keyframes, 1)))
         if parts == 1:
             out.append(run)
             continue
@@ -312,7 +320,8 @@ def build_sequences(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
         by_rank = {int(table.rank[m]): int(m) for m in members}
         runs = split_runs(sorted(by_rank), config.max_gap)
         if max_span_s is not None:
-            runs = cut_long(runs, {p: float(table.timestamps[by_rank[p]]) for p in by_rank}, max_span_s)
+            runs = cut_long(runs, {p: float(table.timestamps[by_rank[p]]) for p in by_rank}, max_span_s,
+                            _MIN_PART_KEYFRAMES)
         if config.sequence_descriptor == "fixed":
             runs = cut_fixed(runs, config.fixed_length)
         found.extend((int(c), np.array([by_rank[p] for p in run], dtype=np.int64)) for run in runs)
