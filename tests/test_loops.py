@@ -318,6 +318,39 @@ def test_sequence_graph_link_cap_keeps_each_sequences_best_links():
         assert (min(a, b), max(a, b)) in kept
 
 
+def _greedy_cap(edges, n, max_links):
+    """The link cap as first written: edges best first (ties in list order), each kept while
+    either end has fewer than max_links kept edges."""
+    count = np.zeros(n, dtype=np.int64)
+    keep = []
+    for e in sorted(range(len(edges)), key=lambda e: -edges[e][2]):
+        a, b, _ = edges[e]
+        if count[a] < max_links or count[b] < max_links:
+            keep.append(e)
+            count[a] += 1
+            count[b] += 1
+    return [edges[e] for e in sorted(keep)]
+
+
+@pytest.mark.parametrize("n, dim, rounded", [(60, 8, False), (60, 3, True), (2300, 6, True)])
+def test_the_link_cap_keeps_what_the_greedy_keeps(n, dim, rounded):
+    """The ranked cap (and, above 2000 sequences, the first pass that leaves out edges below both
+    ends' max_links-th best) keeps exactly the greedy's edges, ties included."""
+    rng = np.random.default_rng(n + dim)
+    desc = rng.normal(size=(n, dim))
+    if rounded:  # many equal cosines
+        desc = np.round(desc)
+    desc = (desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-9)).astype(np.float32)
+    t0 = np.sort(rng.uniform(0, 20 * n, n))
+    seqs = hier.Sequences([np.array([0])] * n, np.zeros(n, dtype=int), t0, t0 + rng.uniform(0, 5, n))
+    full = hier.sequence_graph(desc, seqs, threshold=0.0, temporal_window_s=10.0)
+    assert len(full) > 10 * n
+    for max_links in (1, 3, 10):
+        capped = hier.sequence_graph(desc, seqs, threshold=0.0, temporal_window_s=10.0, max_links=max_links)
+        assert capped == _greedy_cap(full, n, max_links)
+        assert len(capped) < len(full)
+
+
 def _two_passes(seed: int = 0):
     """Place A seen at t 0..5 and again at t 40..45 (same local features, noisy global
     descriptors); place B, unrelated, at t 20..25. Returns keyframes, descriptors, rows of A1, A2, B."""
