@@ -568,34 +568,33 @@ def _sequence_scales(table: KeyframeTable, rows: np.ndarray, labels: np.ndarray,
     whole runs first; links as indices into them; the whole runs' t_s; the finer scale's t_s or
     None)."""
     empty = Sequences([], np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    found, links, thresholds = [], [], []
-    spans = [None] if config.max_sequence_s is None else [None, config.max_sequence_s]
-    for span in spans:
-        scale_notes = notes if span is None else []
-        seqs = build_sequences(table, rows, labels, config, scale_notes, span) if len(rows) else empty
-        if span is not None and len(seqs) == len(found[0]) and all(
-                np.array_equal(a, b) for a, b in zip(seqs.rows, found[0].rows)):
-            break  # no run is longer than the finer scale: it would repeat the whole runs
-        desc = sequence_descriptors(seqs, descriptors, table.global_descriptors, config.sequence_descriptor,
-                                    scale_notes)
-        if config.pca_dim is not None:
-            desc = reduce_pca(desc, config.pca_dim, config.seed, scale_notes)
-        t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc, seqs.t_start, seqs.t_end,
-                         config, "sequence", scale_notes)
-        offset = sum(len(f) for f in found)
-        links.extend((a + offset, b + offset, sim) for a, b, sim in
-                     sequence_graph(desc, seqs, t_s, config.temporal_window_s, config.max_links_per_sequence))
-        found.append(seqs)
-        thresholds.append(t_s)
-        notes.extend(f"finer sequences (max_sequence_s={span:g}): {n}" for n in scale_notes if span is not None)
-    if len(found) == 1:
-        return found[0], links, thresholds[0], None
-    whole, fine = found
-    return (Sequences(rows=whole.rows + fine.rows, cluster=np.concatenate([whole.cluster, fine.cluster]),
-                      t_start=np.concatenate([whole.t_start, fine.t_start]),
-                      t_end=np.concatenate([whole.t_end, fine.t_end]),
-                      finer=np.concatenate([np.zeros(len(whole), bool), np.ones(len(fine), bool)])),
-            links, thresholds[0], thresholds[1])
+    whole = build_sequences(table, rows, labels, config, notes) if len(rows) else empty
+    links, t_s = _scale_graph(whole, table, descriptors, config, notes)
+    if config.max_sequence_s is None or not len(rows):
+        return whole, links, t_s, None
+    fine_notes: list[str] = []
+    fine = build_sequences(table, rows, labels, config, fine_notes, config.max_sequence_s)
+    if len(fine) == len(whole) and all(np.array_equal(a, b) for a, b in zip(fine.rows, whole.rows)):
+        return whole, links, t_s, None  # no run is longer than the finer scale: it would repeat them
+    fine_links, t_fine = _scale_graph(fine, table, descriptors, config, fine_notes)
+    notes.extend(f"finer sequences (max_sequence_s={config.max_sequence_s:g}): {n}" for n in fine_notes)
+    n = len(whole)
+    both = Sequences(rows=whole.rows + fine.rows, cluster=np.concatenate([whole.cluster, fine.cluster]),
+                     t_start=np.concatenate([whole.t_start, fine.t_start]),
+                     t_end=np.concatenate([whole.t_end, fine.t_end]),
+                     finer=np.concatenate([np.zeros(n, bool), np.ones(len(fine), bool)]))
+    return both, links + [(a + n, b + n, sim) for a, b, sim in fine_links], t_s, t_fine
+
+
+def _scale_graph(sequences: Sequences, table: KeyframeTable, descriptors: Any, config: HierarchicalConfig,
+                 notes: list[str]) -> tuple[list[tuple[int, int, float]], float]:
+    """Steps 3-4 for one scale's sequences: their descriptors, t_s and sequence graph."""
+    desc = sequence_descriptors(sequences, descriptors, table.global_descriptors, config.sequence_descriptor, notes)
+    if config.pca_dim is not None:
+        desc = reduce_pca(desc, config.pca_dim, config.seed, notes)
+    t_s = _threshold(config.sequence_threshold, config.sequence_percentile, desc, sequences.t_start,
+                     sequences.t_end, config, "sequence", notes)
+    return sequence_graph(desc, sequences, t_s, config.temporal_window_s, config.max_links_per_sequence), t_s
 
 
 # --- the detector --------------------------------------------------------------------------
@@ -691,23 +690,22 @@ def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering
             for s, rs in enumerate(sequences.rows)
         ],
         "graph_edges": [{"a": int(a), "b": int(b), "similarity": float(sim)} for a, b, sim in edges],
-        "thresholds": {"sequence": float(t_s), "frame": float(t_g),
-                       "temporal_window_s": float(config.temporal_window_s),
-                       "sequence_descriptor": config.sequence_descriptor,
-                       "max_sequence_s": None if config.max_sequence_s is None else float(config.max_sequence_s),
-                       "sequence_finer": None if t_fine is None else float(t_fine)},
+        "thresholds": _thresholds(config, t_s, t_g, t_fine),
     }
+
+
+def _thresholds(config: HierarchicalConfig, t_s: float, t_g: float, t_fine: float | None) -> dict:
+    return {"sequence": float(t_s), "frame": float(t_g), "temporal_window_s": float(config.temporal_window_s),
+            "sequence_descriptor": config.sequence_descriptor,
+            "max_sequence_s": None if config.max_sequence_s is None else float(config.max_sequence_s),
+            "sequence_finer": None if t_fine is None else float(t_fine)}
 
 
 def _empty_topology(config: HierarchicalConfig) -> dict:
     return {"k": 0, "k_selection": str(config.k_selection), "inertia": [], "k_range": [],
             "inertia_sample_size": 0, "keyframe_ids": [], "clusters": [], "sequences": [],
             "graph_edges": [],
-            "thresholds": {"sequence": float(config.sequence_threshold), "frame": float(config.frame_threshold),
-                           "temporal_window_s": float(config.temporal_window_s),
-                           "sequence_descriptor": config.sequence_descriptor,
-                           "max_sequence_s": None if config.max_sequence_s is None else float(config.max_sequence_s),
-                           "sequence_finer": None}}
+            "thresholds": _thresholds(config, config.sequence_threshold, config.frame_threshold, None)}
 
 
 # --- picture -------------------------------------------------------------------------------
