@@ -8,6 +8,7 @@ same encoder that makes the SeqVLADs, so frame and sequence similarities stay co
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 
@@ -332,10 +333,16 @@ def _greedy_cap(edges, n, max_links):
     return [edges[e] for e in sorted(keep)]
 
 
-@pytest.mark.parametrize("n, dim, rounded", [(60, 8, False), (60, 3, True), (2300, 6, True)])
-def test_the_link_cap_keeps_what_the_greedy_keeps(n, dim, rounded):
+@pytest.mark.parametrize("n, dim, rounded, cache_cells", [(60, 8, False, None), (60, 3, True, None),
+                                                        (2300, 6, True, None), (2300, 6, True, 0)])
+def test_the_link_cap_keeps_what_the_greedy_keeps(n, dim, rounded, cache_cells, monkeypatch):
     """The ranked cap (and, above 2000 sequences, the first pass that leaves out edges below both
-    ends' max_links-th best) keeps exactly the greedy's edges, ties included."""
+    ends' max_links-th best, its blocks kept for the second pass or, too many to keep, computed
+    again) keeps exactly the greedy's edges, ties included."""
+    if cache_cells is not None:
+        monkeypatch.setattr(hier, "_GRAPH_CACHE_CELLS", cache_cells)
+    else:
+        assert n * n <= hier._GRAPH_CACHE_CELLS
     rng = np.random.default_rng(n + dim)
     desc = rng.normal(size=(n, dim))
     if rounded:  # many equal cosines
@@ -397,6 +404,9 @@ def test_a_pair_reached_through_several_links_is_kept_once_with_its_best_score()
     assert list(zip(row_i.tolist(), row_j.tolist())) == [(0, 3)]
     assert score.tolist() == [1.0] and edge.tolist() == [0]
     assert len(hier.frame_pairs(edges, seqs, table, 0.5, temporal_window_s=100)[0]) == 0
+    # Spans 49 s apart: with a 49.5 s window each pair is judged by its own times (51 s apart).
+    assert hier.frame_pairs(edges, seqs, table, 0.5, temporal_window_s=49.5)[0].tolist() == [0]
+    assert len(hier.frame_pairs(edges, seqs, table, 0.5, temporal_window_s=51)[0]) == 0
 
 
 # --- the payoff: a revisit from the opposite direction ----------------------------------------
@@ -722,6 +732,26 @@ def test_every_mode_is_deterministic():
         assert all(c.i < c.j for c in a.candidates)
     other = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H(seed=1)))
     assert other.topology["k"] >= 1  # another seed runs too (its clusters may differ)
+
+
+def test_hierarchical_candidates_come_ranked_as_detect_loops_orders_them():
+    """The detector returns its candidates best first, ties by (i, j), and says so, so that
+    detect_loops does not sort a million of them again; many equal scores here."""
+    keyframes, d, _ = clustered_descriptors(400, seed=12)
+    g = d.global_descriptors.copy()
+    g[1::2] = g[0::2]  # keyframes 2k and 2k+1 alike: pairs tie in twos and fours
+    d.global_descriptors = g
+    # Ids in another order than time, so that ties are not already in row order.
+    ids = np.random.default_rng(0).permutation(len(keyframes)) + 1000
+    keyframes = [dataclasses.replace(kf, id=int(i)) for kf, i in zip(keyframes, ids)]
+    out = hier.detect(keyframes, d, H())
+    assert out.ranked and len(out.candidates) > 100
+    scores = [c.score for c in out.candidates]
+    assert len(set(scores)) < 0.6 * len(scores)
+    key = lambda c: (-c.score, c.i, c.j)  # noqa: E731
+    assert [key(c) for c in out.candidates] == sorted(key(c) for c in out.candidates)
+    result = detect_loops("hierarchical", keyframes, d, LoopsConfig(hierarchical=H()))
+    assert [(c.i, c.j) for c in result.candidates] == [(c.i, c.j) for c in out.candidates]
 
 
 def test_topology_is_plain_json():

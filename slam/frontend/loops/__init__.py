@@ -77,8 +77,11 @@ def detect_loops(mode: str, keyframes: Sequence[Keyframe], descriptors: Any,
     start = time.perf_counter()
     output = entry.detect(keyframes, descriptors, config)
     seconds = time.perf_counter() - start
-    with gc_paused():
-        candidates = sorted(output.candidates, key=lambda c: (-c.score, c.i, c.j))
+    if output.ranked:
+        candidates = list(output.candidates)
+    else:
+        with gc_paused():
+            candidates = sorted(output.candidates, key=lambda c: (-c.score, c.i, c.j))
     for note in output.notes:
         log.info("loops (%s): %s", mode, note)
     return DetectionResult(mode=mode, candidates=candidates, seconds=seconds,

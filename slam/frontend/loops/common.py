@@ -21,12 +21,14 @@ from slam.types import Keyframe, LoopCandidate
 
 @dataclass
 class DetectorOutput:
-    """What one detector returns: candidates (any order), an optional topology dict (JSON
+    """What one detector returns: candidates (any order, or ``ranked``: already best score
+    first, ties by (i, j), so detect_loops need not sort them), an optional topology dict (JSON
     serialisable) and notes that explain degenerate input or dropped data."""
 
     candidates: list[LoopCandidate]
     topology: dict | None = None
     notes: list[str] = field(default_factory=list)
+    ranked: bool = False
 
 
 @dataclass

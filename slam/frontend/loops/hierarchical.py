@@ -79,6 +79,9 @@ _FLOOR_MARGIN = 1e-4
 # ... and runs only for graphs of more sequences than this (a few hundred thousand edges at most
 # below it, which _link_cap ranks in well under a second; above it a second pass of products).
 _FLOOR_PASS_ABOVE = 2000
+# Similarity cells (sequences squared) up to which the sequence graph's first-pass blocks are
+# kept for its second pass: ~6 bytes a cell (the cosines, the two masks), so ~240 MB at most.
+_GRAPH_CACHE_CELLS = 40_000_000
 # The finer scale's parts hold at least this many keyframes (cut_long's min_keyframes): a 2 s part
 # is ~10 keyframes on the rendered walks (5 a second), 2 where keyframes come once a second.
 _MIN_PART_KEYFRAMES = 5
@@ -422,17 +425,26 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
             yield start, stop, sims, (b != a) & (sims >= threshold) & (gap > temporal_window_s), b > a
 
     floor = None
+    second_pass = blocks
     if max_links is not None and s > max(max_links, _FLOOR_PASS_ABOVE):
         # First pass: each sequence's max_links-th best similarity over all its partners. An edge
         # below that at both its ends cannot survive the cap (_link_cap), so it is never listed:
-        # at 20 000 keyframes the finer scale has millions of edges above the threshold.
+        # at 20 000 keyframes the finer scale has millions of edges above the threshold. Where
+        # the blocks fit in _GRAPH_CACHE_CELLS they are kept for the second pass, not recomputed
+        # (the same products, so the same edges to the bit).
         floor = np.full(s, -np.inf)
-        for start, stop, sims, ok, _ in blocks():
+        cache = [] if s * s <= _GRAPH_CACHE_CELLS else None
+        for block in blocks():
+            start, stop, sims, ok, _ = block
             masked = np.where(ok, sims, -np.inf)
             floor[start:stop] = -np.partition(-masked, max_links - 1, axis=1)[:, max_links - 1]
+            if cache is not None:
+                cache.append(block)
         floor -= _FLOOR_MARGIN  # the same cosine from the other sequence's row may differ in its last bits
+        if cache is not None:
+            second_pass = cache.__iter__
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    for start, stop, sims, ok, upper in blocks():
+    for start, stop, sims, ok, upper in second_pass():
         keep = ok & upper
         if floor is not None:
             keep &= sims >= np.minimum(floor[start:stop, None], floor[None, :])
@@ -484,12 +496,21 @@ def frame_pairs(edges: list[tuple[int, int, float]], sequences: Sequences, table
     links before the finer scale's, so the paper's candidates are what they are without it).
     """
     g = table.global_descriptors
+    # Two sequences whose spans are more than the window apart (every link of sequence_graph)
+    # have all their frame pairs more than the window apart: the per-pair test is skipped there.
+    ea = np.array([a for a, _, _ in edges], dtype=np.int64)
+    eb = np.array([b for _, b, _ in edges], dtype=np.int64)
+    apart = (time_gap(sequences.t_start[ea], sequences.t_end[ea], sequences.t_start[eb], sequences.t_end[eb])
+             > temporal_window_s).tolist() if len(edges) else []
     parts = []
     for e, (a, b, _) in enumerate(edges):
         ra, rb = sequences.rows[a], sequences.rows[b]
         sims = g[ra] @ g[rb].T
-        dt = np.abs(table.timestamps[ra][:, None] - table.timestamps[rb][None, :])
-        ia, ib = np.nonzero((sims >= threshold) & (dt > temporal_window_s))
+        if apart[e]:
+            ia, ib = np.nonzero(sims >= threshold)
+        else:
+            dt = np.abs(table.timestamps[ra][:, None] - table.timestamps[rb][None, :])
+            ia, ib = np.nonzero((sims >= threshold) & (dt > temporal_window_s))
         score = sims[ia, ib]
         if max_pairs_per_link is not None and len(score) > max_pairs_per_link:
             keep = np.argsort(-score, kind="stable")[:max_pairs_per_link]
@@ -625,7 +646,7 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     link_scale = np.array([int(sequences.finer[a]) for a, _, _ in edges], dtype=np.int64)
     row_i, row_j, score, edge = frame_pairs(edges, sequences, table, t_g, config.temporal_window_s,
                                             config.max_pairs_per_link, edge_rank=link_scale)
-    # Best first, so that detect_loops' final sort finds the list already in order.
+    # Best first, ties by keyframe ids: detect_loops' order, so it need not sort them again.
     order = np.lexsort((table.ids[row_j], table.ids[row_i], -score))
     row_i, row_j, score, edge = row_i[order], row_j[order], score[order], edge[order]
     # A keyframe is in one sequence per scale (two when runs are also cut finer): a candidate's
@@ -633,17 +654,23 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     seq_of = np.full((2, len(table)), -1, dtype=np.int64)
     for s, rs in enumerate(sequences.rows):
         seq_of[int(sequences.finer[s]), rs] = s
+    # Built before the candidates: once ~1M of them are alive, every garbage collection the
+    # topology's small objects trigger walks them all (1.4 s at 20 000 keyframes).
+    topology = topology_dict(table, rows, clustering, sequences, edges, config, t_s, t_g, t_fine)
     cluster = sequences.cluster.tolist()
     ids = table.ids.tolist()
+    link_sim = [sim for _, _, sim in edges]
+    link_finer = link_scale.astype(bool).tolist()
     candidates = []
-    # frame_pairs already puts the smaller keyframe id first.
+    # frame_pairs already puts the smaller keyframe id first. Plain lists in the loop: it runs
+    # once per candidate (1.3M at 20 000 keyframes), where a numpy scalar costs as much as a dict.
     with gc_paused():
         scale = link_scale[edge] if len(edge) else np.zeros(0, dtype=np.int64)
         for ri, rj, sc, e, si, sj in zip(row_i.tolist(), row_j.tolist(), score.tolist(), edge.tolist(),
                                          seq_of[scale, row_i].tolist(), seq_of[scale, row_j].tolist()):
             why = {"mode": "hierarchical", "sequences": (si, sj), "clusters": (cluster[si], cluster[sj]),
-                   "sequence_similarity": edges[e][2]}
-            if link_scale[e]:
+                   "sequence_similarity": link_sim[e]}
+            if link_finer[e]:
                 why["finer"] = True  # only the finer scale reaches it: verified after the rest
             candidates.append(LoopCandidate(ids[ri], ids[rj], sc, why))
     whole = int((~sequences.finer).sum())
@@ -653,10 +680,9 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
         notes.append(f"no sequence pair reaches t_s={t_s:.3g} outside the {config.temporal_window_s:g} s window")
     elif edges and not candidates:
         notes.append(f"{len(edges)} linked sequence pair(s), but no frame pair reaches t_g={t_g:.3g}")
-    topology = topology_dict(table, rows, clustering, sequences, edges, config, t_s, t_g, t_fine)
     log.debug("hierarchical: K=%d, %d sequences, %d links, %d candidates",
               clustering.k, len(sequences), len(edges), len(candidates))
-    return DetectorOutput(candidates, topology, notes)
+    return DetectorOutput(candidates, topology, notes, ranked=True)
 
 
 def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering, sequences: Sequences,
@@ -684,7 +710,7 @@ def topology_dict(table: KeyframeTable, rows: np.ndarray, clustering: Clustering
         "keyframe_ids": [int(i) for i in ids],
         "clusters": clusters,
         "sequences": [
-            {"id": s, "cluster": int(sequences.cluster[s]), "keyframes": [int(ids[r]) for r in rs],
+            {"id": s, "cluster": int(sequences.cluster[s]), "keyframes": ids[rs].tolist(),
              "t_start": float(sequences.t_start[s]), "t_end": float(sequences.t_end[s]),
              "finer": bool(sequences.finer[s])}
             for s, rs in enumerate(sequences.rows)
