@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--variant", action="append", default=None, metavar="KEY=VALUE[,KEY=VALUE]",
                         help='TrackingConfig overrides (repeatable; "" is the default config)')
     parser.add_argument("--last", type=int, default=None, help="only frames 0..LAST of each dataset")
+    parser.add_argument("--first", type=int, default=0,
+                        help="start at this frame (a chaotic walk judged from several first frames)")
     parser.add_argument("--synth-dir", help="render synthetic scenes here (kept and reused)")
     parser.add_argument("--verbose", action="store_true", help="show the tracker's warnings (lost tracking ...)")
     args = parser.parse_args()
@@ -94,7 +96,7 @@ def main() -> None:
         synth_dir = Path(args.synth_dir) if args.synth_dir else Path(tmp)
         for spec in specs:
             path = render_synthetic(spec, synth_dir) if parse_synthetic(spec) else Path(spec)
-            dataset = open_dataset(path, DatasetConfig(last=args.last))
+            dataset = open_dataset(path, DatasetConfig(first=args.first, last=args.last))
             if dataset.ground_truth is None:
                 raise SystemExit(f"{path}: has no ground truth; the ablation needs it")
             rows = []

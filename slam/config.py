@@ -81,7 +81,11 @@ class TrackingConfig(_Closed):
     depth_min: float = Field(0.1, ge=0, description="nearest depth used (m)")
     depth_max: float = Field(4.0, gt=0, description="farthest depth used (m)")
     trunc_voxel_multiplier: float = Field(8.0, gt=0, description="TSDF truncation in voxels")
-    odometry_distance: float = Field(0.07, gt=0, description="max point distance for dense correspondences (m)")
+    odometry_distance: float = Field(
+        0.035, gt=0,
+        description="max point distance for dense correspondences (m). 3.5 cm rather than Open3D's 7: "
+                    "tracking only, tum_fr1_rpy 0.031 -> 0.026 m, every rendered walk better; 2.5 cm "
+                    "loses the real sequence's fast turns (0.050 m)")
     odometry_iterations: list[int] = Field(
         [6], min_length=1,
         description="dense iterations per pyramid level, coarsest level first, as Open3D's multi-scale "

@@ -272,6 +272,17 @@ def test_two_runs_give_the_same_trajectory(rpy60):
     assert first.statuses == second.statuses
 
 
+def test_the_dense_step_under_open3ds_huber_delta_prints_no_warning(rpy60, capfd):
+    """The default correspondence cut-off (3.5 cm) is below Open3D's 5 cm Huber delta: the loss is
+    least squares within it, and Open3D's warning about that is not shown to the user."""
+    assert TrackingConfig().odometry_distance < 0.05
+    capfd.readouterr()
+    out = track_dataset(EditedDataset(rpy60, order=[0, 1, 2]), TrackingConfig())
+    printed = "".join(capfd.readouterr())
+    assert out.lost_frames == 0
+    assert "Huber" not in printed and "WARNING" not in printed, printed
+
+
 def test_a_turn_taken_from_the_guess_keeps_the_corridor_walls_fitted():
     """In a corridor (walls at x = +-1 m, floor at y = 1 m, seen 1-5 m ahead) the slide along z
     and the rotation come from the feature guess. Turned about the keyframe's origin, the walls

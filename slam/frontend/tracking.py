@@ -204,10 +204,16 @@ class Tracker:
         }[config.method]
         self._criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n))
                           for n in config.odometry_iterations]
-        # Open3D's defaults but for the correspondence distance, which the config sets.
-        self._loss = o3d.t.pipelines.odometry.OdometryLossParams(
-            depth_outlier_trunc=config.odometry_distance, depth_huber_delta=0.05, intensity_huber_delta=0.1
-        )
+        # Open3D's defaults but for the correspondence distance, which the config sets. Below
+        # Open3D's Huber delta of 5 cm the loss is least squares within the cut-off: the delta is
+        # put at the cut-off, and Open3D's warning that the Huber norm "degenerates to L2", which
+        # is the intent, kept off the terminal. A smaller delta was worse: tum_fr1_rpy tracking
+        # only 0.031 -> 0.076 / 0.103 m at 2 / 1 cm (with the 7 cm cut-off).
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            self._loss = o3d.t.pipelines.odometry.OdometryLossParams(
+                depth_outlier_trunc=config.odometry_distance,
+                depth_huber_delta=min(0.05, config.odometry_distance), intensity_huber_delta=0.1
+            )
         # SIFT is the guess (guess: sift) or the fallback where the flow finds no pose (a
         # jump too wide for it: sparse keyframes, a dropped frame).
         self._sift = cv2.SIFT_create(nfeatures=config.sift_features)
