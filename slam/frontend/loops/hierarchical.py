@@ -662,8 +662,8 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     link_sim = [sim for _, _, sim in edges]
     link_finer = link_scale.astype(bool).tolist()
     candidates = []
-    # frame_pairs already puts the smaller keyframe id first. Plain lists in the loop: it runs
-    # once per candidate (1.3M at 20 000 keyframes), where a numpy scalar costs as much as a dict.
+    # frame_pairs already puts the smaller keyframe id first. Plain lists, no numpy scalars, in
+    # the loop: it runs once per candidate (1.3M at 20 000 keyframes).
     with gc_paused():
         scale = link_scale[edge] if len(edge) else np.zeros(0, dtype=np.int64)
         for ri, rj, sc, e, si, sj in zip(row_i.tolist(), row_j.tolist(), score.tolist(), edge.tolist(),
