@@ -425,7 +425,7 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
             yield start, stop, sims, (b != a) & (sims >= threshold) & (gap > temporal_window_s), b > a
 
     floor = None
-    second_pass = blocks
+    listed = blocks()
     if max_links is not None and s > max(max_links, _FLOOR_PASS_ABOVE):
         # First pass: each sequence's max_links-th best similarity over all its partners. An edge
         # below that at both its ends cannot survive the cap (_link_cap), so it is never listed:
@@ -433,18 +433,18 @@ def sequence_graph(desc: np.ndarray, sequences: Sequences, threshold: float,
         # the blocks fit in _GRAPH_CACHE_CELLS they are kept for the second pass, not recomputed
         # (the same products, so the same edges to the bit).
         floor = np.full(s, -np.inf)
-        cache = [] if s * s <= _GRAPH_CACHE_CELLS else None
-        for block in blocks():
+        keep_blocks = s * s <= _GRAPH_CACHE_CELLS
+        kept = []
+        for block in listed:
             start, stop, sims, ok, _ = block
             masked = np.where(ok, sims, -np.inf)
             floor[start:stop] = -np.partition(-masked, max_links - 1, axis=1)[:, max_links - 1]
-            if cache is not None:
-                cache.append(block)
+            if keep_blocks:
+                kept.append(block)
         floor -= _FLOOR_MARGIN  # the same cosine from the other sequence's row may differ in its last bits
-        if cache is not None:
-            second_pass = cache.__iter__
+        listed = kept if keep_blocks else blocks()
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    for start, stop, sims, ok, upper in second_pass():
+    for start, stop, sims, ok, upper in listed:
         keep = ok & upper
         if floor is not None:
             keep &= sims >= np.minimum(floor[start:stop, None], floor[None, :])
@@ -643,7 +643,8 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     sequences, edges, t_s, t_fine = _sequence_scales(table, rows, clustering.labels, descriptors, config, notes)
     t_g = _threshold(config.frame_threshold, config.frame_percentile, table.global_descriptors[rows],
                      table.timestamps[rows], table.timestamps[rows], config, "frame", notes)
-    link_scale = np.array([int(sequences.finer[a]) for a, _, _ in edges], dtype=np.int64)
+    link_finer = [bool(sequences.finer[a]) for a, _, _ in edges]  # the scale each link belongs to
+    link_scale = np.array(link_finer, dtype=np.int64)
     row_i, row_j, score, edge = frame_pairs(edges, sequences, table, t_g, config.temporal_window_s,
                                             config.max_pairs_per_link, edge_rank=link_scale)
     # Best first, ties by keyframe ids: detect_loops' order, so it need not sort them again.
@@ -660,12 +661,11 @@ def detect(keyframes: Sequence[Keyframe], descriptors: Any, config: Hierarchical
     cluster = sequences.cluster.tolist()
     ids = table.ids.tolist()
     link_sim = [sim for _, _, sim in edges]
-    link_finer = link_scale.astype(bool).tolist()
     candidates = []
     # frame_pairs already puts the smaller keyframe id first. Plain lists, no numpy scalars, in
     # the loop: it runs once per candidate (1.3M at 20 000 keyframes).
     with gc_paused():
-        scale = link_scale[edge] if len(edge) else np.zeros(0, dtype=np.int64)
+        scale = link_scale[edge]
         for ri, rj, sc, e, si, sj in zip(row_i.tolist(), row_j.tolist(), score.tolist(), edge.tolist(),
                                          seq_of[scale, row_i].tolist(), seq_of[scale, row_j].tolist()):
             why = {"mode": "hierarchical", "sequences": (si, sj), "clusters": (cluster[si], cluster[sj]),
